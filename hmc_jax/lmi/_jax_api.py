@@ -86,6 +86,7 @@ class JaxLMIResult(NamedTuple):
     a: Any  # () bound a (Σ zᵀz ≤ a)
     Q: Any  # (n, n)
     Y: Any  # (m, n)
+    X0: Any  # (m, m) Kothare's X (|u_i| ≤ sqrt(X0_ii)); zeros without an input bound
     status: Any  # () int32 code into STATUSES
     min_eig: Any  # () smallest eigenvalue over all LMIs and Q̃ at the returned point
     converged: Any  # () bool: gap and residual tolerances met
@@ -185,7 +186,9 @@ def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig())
 
     Returns ``(result, warm_next)`` (``result.warm`` is ``warm_next``). ``warm_next``
     is the iterate kept by the method for warm starts (``_jax_ipm``: near the central
-    path, not the final nearly-boundary point); if no feasible point was found, the
+    path, not the final nearly-boundary point), or the last iterate when the budget ran
+    out before a feasible point was reached (so a small per-step budget still makes
+    progress over successive steps); after a Farkas certificate of infeasibility the
     incoming ``warm`` is passed on unchanged.
     """
     ic = config.ipm
@@ -205,7 +208,7 @@ def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig())
     found = rel_p <= 10.0 * ic.feas_tol  # R_p ≈ 0: F(v) = S ≻ 0
     _, eigs = certificate_jax(st, data, v, ic.jacobi_sweeps)
     lam = jnp.min(eigs)
-    Qn, Yn, an, _ = unpack(st, v)
+    Qn, Yn, an, Xn = unpack(st, v)
     K, okK = spd_solve(Qn, Yn, ic.unroll)  # rows of K = Ỹ Q̃⁻¹ (Q̃ symmetric)
     finite = jnp.all(jnp.isfinite(v)) & jnp.isfinite(lam) & jnp.all(jnp.isfinite(K))
     status = jnp.where(
@@ -216,15 +219,23 @@ def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig())
     vw = jnp.where(state.snap_ok, state.snap_v, v)
     Zw = tuple(jnp.where(state.snap_ok, a, b) for a, b in zip(state.snap_Z, state.Z))
     Qw, Yw, aw, Xw = unpack(st, vw)
-    X0 = (problem.umax[:, None] * Xw * problem.umax[None, :] if st.has_umax
-          else jnp.zeros((st.m, st.m)))
+
+    def x0(X):  # normalised X̃ = diag(1/umax) X₀ diag(1/umax) → X₀
+        if not st.has_umax:
+            return jnp.zeros((st.m, st.m))
+        return problem.umax[:, None] * X * problem.umax[None, :]
+
+    X0 = x0(Xw)
     fresh = WarmStart(Q=s**2 * Qw, Y=s**2 * Yw, a=w**2 * s**2 * aw, X0=X0, Z=Zw, s=s,
                       valid=jnp.asarray(True))
-    warm_next = jax.tree_util.tree_map(lambda a_, b_: jnp.where(found, a_, b_), fresh,
+    # keep the new point if it is feasible, or if the budget ran out on the way there
+    # (the next solve continues from it); after a Farkas certificate pass the old one on
+    keep = found | ~state.infeasible
+    warm_next = jax.tree_util.tree_map(lambda a_, b_: jnp.where(keep, a_, b_), fresh,
                                        jax.tree_util.tree_map(jnp.asarray, warm))
     nan = lambda x: jnp.where(found, x, jnp.nan)  # noqa: E731
     result = JaxLMIResult(
-        K=nan(K), a=nan(w**2 * s**2 * an), Q=nan(s**2 * Qn), Y=nan(s**2 * Yn),
+        K=nan(K), a=nan(w**2 * s**2 * an), Q=nan(s**2 * Qn), Y=nan(s**2 * Yn), X0=nan(x0(Xn)),
         status=status, min_eig=lam, converged=state.converged & found,
         rel_gap=jnp.where(found, rel_gap, jnp.inf), iterations=state.it,
         scale=jnp.stack([s, w]), warm=warm_next,

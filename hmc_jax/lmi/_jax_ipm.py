@@ -33,9 +33,10 @@ Start points. Cold (the rule of SDPT3, Toh, Todd & Tütüncü 1999): ``v₀ = 0`
 ``S₀ = ζI``, ``Z₀ = ξI``. Warm (``v₀`` of a previous solve): ``S₀ = F(v₀)``, shifted
 by a multiple of ``I`` if that is not positive definite; ``Z₀`` the previous dual
 blocks when given, else ``S₀⁻¹/t`` with the most central ``t`` for ``S₀``. A warm start
-begins with one pure centring step (``σ = 1``) and the iterate after it is kept as the
-next warm start: a point near the central path at the incoming gap, well inside the
-feasible set, rather than the final, nearly-boundary one.
+whose gap is already within 10× of ``warm_gap`` begins with one pure centring step
+(``σ = 1``). The first primal-feasible iterate with relative gap ``≤ warm_gap`` (after
+at least one step of a warm start) is kept as the next warm start: a point near the
+central path, well inside the feasible set, rather than the final nearly-boundary one.
 """
 from __future__ import annotations
 
@@ -65,35 +66,37 @@ class IPMConfig(NamedTuple):
         step_frac: fraction of the step to the boundary that is taken.
         bisect: bisection steps of the corrector's step-length search.
         bisect_pred: the same for the predictor (only used to pick ``σ``).
-        warm_gap: a cold solve keeps its first primal-feasible iterate with relative
-            gap ``≤ warm_gap`` as the next warm start.
+        warm_gap: the first primal-feasible iterate with relative gap ``≤ warm_gap``
+            (after at least one step of a warm start) is kept as the next warm start.
         start_delta: shift of a not strictly feasible warm start,
             ``S₀ = F(v₀) + (1 + start_delta)|λ|·I`` with ``λ ≈ λ_min(F(v₀)) < 0``.
         start_sweeps: Jacobi sweeps for that ``λ`` (5: about 1e-11 relative).
-        jacobi_sweeps: Jacobi sweeps of the final eigenvalue certificate (6: converged
-            to ~1e-13·‖M‖ for the 11×11 dissipation LMI).
+        jacobi_sweeps: Jacobi sweeps of the final eigenvalue certificate (8: converged
+            to ~1e-15·‖M‖ for 11×11 matrices of condition number 1e12; 6 leave
+            ~5e-12·‖M‖).
         loop: ``"while"`` (a bounded ``lax.while_loop``: stops when every element of a
             vmapped batch is done) or ``"fori"`` (always ``max_iter`` iterations).
         unroll: the small Cholesky, triangular-inverse and pivot routines as Python
-            loops over the static size (True: about 1.5× faster to run) or as
-            ``lax.fori_loop`` (False: compiles 2-3× faster; docs/lmi.md).
+            loops over the static size (True: about 1.5× faster to run, for long
+            campaigns) or as ``lax.fori_loop`` (False, the default: compiles about 3×
+            faster, ~8 s instead of ~25 s here; docs/lmi.md).
     """
 
-    max_iter: int = 40
+    max_iter: int = 30
     margin: float = 1e-7
     gap_tol: float = 1e-8
     feas_tol: float = 1e-10
     dual_tol: float = 1e-5
-    inf_tol: float = 1e-7
+    inf_tol: float = 1e-6
     step_frac: float = 0.95
-    bisect: int = 8
-    bisect_pred: int = 4
+    bisect: int = 6
+    bisect_pred: int = 3
     warm_gap: float = 1e-4
     start_delta: float = 0.1
     start_sweeps: int = 5
-    jacobi_sweeps: int = 6
+    jacobi_sweeps: int = 8
     loop: str = "while"
-    unroll: bool = True
+    unroll: bool = False
 
 
 class IPMState(NamedTuple):
@@ -105,7 +108,7 @@ class IPMState(NamedTuple):
     done: Any  # () bool: converged, infeasible or stopped on a numerical failure
     converged: Any  # () bool
     infeasible: Any  # () bool: Farkas certificate found
-    warm: Any  # () bool: warm start (its first iteration is a centring step)
+    warm: Any  # () bool: warm start (may begin with a centring step)
     it: Any  # () int: iterations taken
     info: Any  # (3,) last (α_p, α_d, σ), for diagnostics
     snap_v: Any  # (N,) the next warm start
@@ -308,32 +311,36 @@ def step(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int) -> IPMStat
     adj_Sinv = _adj(groups, Sinv)
 
     def direction(sigma_mu, D):
-        rhs = base + sigma_mu * adj_Sinv
-        if D is not None:
-            rhs = rhs - _adj(groups, tuple(Si @ Di for Si, Di in zip(Sinv, D)))
+        """HKM direction for the target σμ and the second-order term D."""
+        rhs = base + sigma_mu * adj_Sinv - _adj(groups, tuple(Si @ Di for Si, Di in zip(Sinv, D)))
         dv = solve(rhs)
         dS = tuple(A + R for A, R in zip(_lin(groups, dv), Rp))
-        dZ = []
-        for i, (Si, Zi, dSi) in enumerate(zip(Sinv, st.Z, dS)):
-            X = sigma_mu * Si - Zi - Si @ dSi @ Zi
-            if D is not None:
-                X = X - Si @ D[i]
-            dZ.append(_sym(X))
-        return dv, dS, tuple(dZ)
+        dZ = tuple(_sym(sigma_mu * Si - Zi - Si @ dSi @ Zi - Si @ Di)
+                   for Si, Zi, dSi, Di in zip(Sinv, st.Z, dS, D))
+        return dv, dS, dZ
 
-    # predictor: only its step lengths are used, to choose σ
-    _, dS_a, dZ_a = direction(0.0, None)
-    ap = _max_step(LiS, dS_a, cfg.step_frac, cfg.bisect_pred, u)
-    ad = _max_step(LiZ, dZ_a, cfg.step_frac, cfg.bisect_pred, u)
-    mu_aff = _tr(tuple(S + ap * d for S, d in zip(st.S, dS_a)),
-                 tuple(Z + ad * d for Z, d in zip(st.Z, dZ_a))) / nu
-    sigma = jnp.clip((mu_aff / jnp.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
     centre = st.warm & (st.it == 0) & (rel_gap <= CENTRE_FACTOR * cfg.warm_gap)
-    sigma = jnp.where(centre, 1.0, sigma)
-    # corrector
-    dv, dS, dZ = direction(sigma * mu, tuple(a @ b for a, b in zip(dS_a, dZ_a)))
-    ap = _max_step(LiS, dS, cfg.step_frac, cfg.bisect, u)
-    ad = _max_step(LiZ, dZ, cfg.step_frac, cfg.bisect, u)
+
+    def half(i, carry):
+        """i = 0: predictor (σ = 0, D = 0), which sets σ and D; i = 1: corrector."""
+        sigma_mu, D, _, _, _, _, _, sigma = carry
+        dv, dS, dZ = direction(sigma_mu, D)
+        nb = jnp.where(i == 0, cfg.bisect_pred, cfg.bisect)
+        ap = _max_step(LiS, dS, cfg.step_frac, nb, u)
+        ad = _max_step(LiZ, dZ, cfg.step_frac, nb, u)
+        mu_aff = _tr(tuple(S + ap * d for S, d in zip(st.S, dS)),
+                     tuple(Z + ad * d for Z, d in zip(st.Z, dZ))) / nu
+        sig = jnp.clip((mu_aff / jnp.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
+        sig = jnp.where(centre, 1.0, sig)  # a warm start close to warm_gap centres first
+        first = i == 0
+        return (jnp.where(first, sig * mu, sigma_mu),
+                tuple(jnp.where(first, a @ b, Di) for a, b, Di in zip(dS, dZ, D)),
+                dv, dS, dZ, ap, ad, jnp.where(first, sig, sigma))
+
+    zeros = tuple(jnp.zeros_like(Si) for Si in st.S)
+    init = (jnp.zeros_like(mu), zeros, jnp.zeros_like(st.v), zeros, zeros,
+            jnp.zeros_like(mu), jnp.zeros_like(mu), jnp.zeros_like(mu))
+    _, _, dv, dS, dZ, ap, ad, sigma = jax.lax.fori_loop(0, 2, half, init)
 
     healthy = okS & okM & jnp.all(jnp.isfinite(dv)) & jnp.isfinite(ap) & jnp.isfinite(ad)
     move = ~st.done & ~converged & ~farkas & healthy

@@ -15,9 +15,9 @@ axes ``(..., k, k)``.
   as a ``lax.fori_loop`` on masked full-size arrays (``unroll=False``: a smaller
   program; the whole solver compiles 2-3× faster, docs/lmi.md).
 * :func:`eigvalsh`, :func:`min_eig` — parallel cyclic Jacobi (round-robin "circle"
-  ordering, a fixed number of sweeps in a ``lax.fori_loop``): converged to about
-  1e-15·‖M‖ after 6 sweeps for ``k ≤ 12`` (quadratic convergence; the tests compare
-  with ``numpy.linalg.eigvalsh``).
+  ordering, a fixed number of sweeps in a ``lax.fori_loop``): within 1e-13·‖M‖ of
+  ``numpy.linalg.eigvalsh`` after 8 sweeps for ``k ≤ 12``, also at condition number
+  1e12 (quadratic convergence; 6 sweeps leave ~5e-12·‖M‖ there).
 """
 from __future__ import annotations
 

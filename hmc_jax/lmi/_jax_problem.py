@@ -12,7 +12,7 @@ Everything here is jittable and per instance (``jax.vmap`` adds batch axes). Str
 * :func:`affine_blocks` — every LMI matrix as ``F_i(v) = F_i0 + Σ_j v_j F_ij``, obtained
   by evaluating the one problem definition ``_blocks.lmi_blocks`` at ``v = 0`` and at
   the unit vectors (exact: the LMIs are affine in ``v``), grouped by matrix size so that
-  each group is one batched array.
+  each group is one stacked array.
 """
 from __future__ import annotations
 
@@ -158,41 +158,24 @@ def block_matrices(st: Structure, data: LMIData, v) -> dict[str, Any]:
     return {k: (M + M.T) / 2 for k, M in out.items()}
 
 
-def affine_blocks(st: Structure, data: LMIData, margin, pad: bool = False):
-    """Every LMI as an affine map ``F_i(v) = F_i0 + Σ_j v_j F_ij``, in stacked groups.
+def affine_blocks(st: Structure, data: LMIData, margin):
+    """Every LMI as an affine map ``F_i(v) = F_i0 + Σ_j v_j F_ij``, stacked by size.
 
     The basis is exact: ``F_i0 = lmi_i(0) − margin·I`` and ``F_ij = lmi_i(e_j) −
-    lmi_i(0)``. The LMIs of the largest size form one group; with ``pad=True`` all
-    smaller ones form a second group, each padded to the largest of their sizes with
-    ``I`` in ``F_i0`` and zeros in ``F_ij`` (a constant block ``I ⪰ 0``: it leaves the
-    log-det barrier, hence the central path, unchanged, and halves the number of array
-    operations per iteration). With ``pad=False`` there is one group per size.
-
-    Returns ``(groups, names)``: a tuple of :class:`BlockGroup` (smallest size first)
-    and, per group, the names of the LMIs it stacks, in ``lmi_blocks`` order.
+    lmi_i(0)`` (``lmi_blocks`` with ``jnp.block``, at ``v = 0`` and, under ``vmap``, at
+    the unit vectors). Returns ``(groups, names)``: a tuple of :class:`BlockGroup`, one
+    per matrix size (smallest first; 1, 4, 5 and 11 for the paper's channel), and per
+    group the names of the LMIs it stacks, in ``lmi_blocks`` order.
     """
     N = st.n_vars
     zero = block_matrices(st, data, jnp.zeros(N))
     unit = jax.vmap(lambda e: block_matrices(st, data, e))(jnp.eye(N))
-    sizes = sorted({M.shape[-1] for M in zero.values()})
-    if pad and len(sizes) > 2:
-        bins = [(sizes[-2], [k for k in sizes[:-1]]), (sizes[-1], [sizes[-1]])]
-    else:
-        bins = [(k, [k]) for k in sizes]
     groups, names = [], []
-    for kg, members in bins:
-        keys = [nm for nm, M in zero.items() if M.shape[-1] in members]
-        F0s, Fvs = [], []
-        for nm in keys:
-            k = zero[nm].shape[-1]
-            F0 = zero[nm] - margin * jnp.eye(k)
-            Fv = unit[nm] - zero[nm][None]  # (N, k, k)
-            if k < kg:
-                F0 = jnp.zeros((kg, kg)).at[:k, :k].set(F0).at[k:, k:].set(jnp.eye(kg - k))
-                Fv = jnp.zeros((N, kg, kg)).at[:, :k, :k].set(Fv)
-            F0s.append(F0)
-            Fvs.append(Fv)
-        groups.append(BlockGroup(F0=jnp.stack(F0s), Fz=jnp.stack(Fvs, axis=1)))
+    for k in sorted({M.shape[-1] for M in zero.values()}):
+        keys = [nm for nm, M in zero.items() if M.shape[-1] == k]
+        F0 = jnp.stack([zero[nm] for nm in keys])  # (nb, k, k)
+        Fz = jnp.stack([unit[nm] for nm in keys], axis=1) - F0[None]  # (N, nb, k, k)
+        groups.append(BlockGroup(F0=F0 - margin * jnp.eye(k), Fz=Fz))
         names.append(keys)
     return tuple(groups), names
 
@@ -203,7 +186,7 @@ def evaluate(groups, z):
 
 
 def barrier_parameter(groups) -> int:
-    """``ν = Σ_i k_i`` over the (padded) blocks: the barrier parameter (static)."""
+    """``ν = Σ_i k_i``: the log-det barrier parameter (static)."""
     return int(sum(g.F0.shape[0] * g.F0.shape[1] for g in groups))
 
 
