@@ -114,6 +114,19 @@ def main(argv=None):
                                     "total": total / 2**20,
                                     "temp": ma.temp_size_in_bytes / 2**20}
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    res["lmi_iterations"] = st.lmi.iterations
+    # the targets on a 2-core CPU, and whether this run met them (a fact, not a
+    # pass/fail of the script: the figures are reported either way)
+    targets = {"ratio_every_step": (">=", 300.0), "ratio_cached": (">=", 3000.0),
+               "compile_s": ("<=", 60.0)}
+    res["targets"] = {k: {"target": f"{op} {v:g}", "value": res[k],
+                          "met": bool(res[k] >= v if op == ">=" else res[k] <= v)}
+                      for k, (op, v) in targets.items()}
+    if "memory_program_mb" in res:
+        res["targets"]["memory_program_mb"] = {
+            "target": "< 4096 (4,096 draws x 2,000 steps)",
+            "value": res["memory_program_mb"]["total"],
+            "met": bool(res["memory_program_mb"]["total"] < 4096)}
     Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps(res, indent=2))
 

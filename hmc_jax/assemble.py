@@ -15,17 +15,34 @@ import numpy as np
 
 from . import charmodel, engine, gray_id, noise
 from .lmi import _jax_api as lmi_jax
+from .lmi._jax_ipm import IPMConfig
 from .simulate import channel_settings, plant_params
 from .study import Study
 from .units import DEG
 
 
-def engine_config(study: Study, *, resolve: str = "every_step", theta_tol: float = 1e-3,
+#: Interior-point budget of a cold start (the first solve of each channel): cold solves
+#: of the paper's problem take 17-25 iterations (docs/lmi.md).
+COLD_ITERATIONS = 30
+
+
+def engine_config(study: Study, *, resolve: str | None = None, theta_tol: float | None = None,
                   solver: lmi_jax.JaxConfig | None = None,
                   record: bool = False) -> engine.EngineConfig:
-    """Static structure of ``study`` for the engine."""
+    """Static structure of ``study`` for the engine.
+
+    ``resolve``, ``theta_tol`` default to the study's ``[lmi]`` values; ``solver`` to a
+    warm-started interior-point method with a budget of ``lmi.iterations`` iterations
+    per warm solve and ``COLD_ITERATIONS`` for a cold one (the first solve of a draw),
+    each element of a batch stopping on its own budget and convergence (so a draw's
+    result does not depend on its batch-mates); ``unroll=True``: the small
+    factorisations unrolled, faster to run for a longer compile.
+    """
     s0 = channel_settings(study, study.channels[0])
     m = study.mpc
+    if solver is None:
+        solver = lmi_jax.JaxConfig(ipm=IPMConfig(max_iter=study.lmi.iterations,
+                                                 cold_iter=COLD_ITERATIONS, unroll=True))
     return engine.EngineConfig(
         plant=study.sim.plant, channels=study.channels, n_steps=study.n_steps,
         dt=study.sim.dt_s, substeps=study.sim.substeps,
@@ -33,8 +50,10 @@ def engine_config(study: Study, *, resolve: str = "every_step", theta_tol: float
         id_config=s0.id_config, identify=s0.identify,
         noise_to_ctrl=study.noise.target == "measurement",
         disturbance=m.disturbance, input_bound=m.input_bound, output_bounds=m.output_bounds,
-        compensate=m.compensate, trim=m.trim, resolve=resolve, theta_tol=theta_tol,
-        solver=solver if solver is not None else lmi_jax.JaxConfig(), record=record)
+        compensate=m.compensate, trim=m.trim,
+        resolve=study.lmi.resolve if resolve is None else resolve,
+        theta_tol=study.lmi.theta_tol if theta_tol is None else theta_tol,
+        solver=solver, record=record)
 
 
 def controls(study: Study) -> engine.Controls:

@@ -12,10 +12,19 @@ program runs on a GPU.
 
 Per step k and channel c (the paper's Algorithm, as in :mod:`hmc_jax.controller`):
 identify θ̂ (once the window is full) → uc, umax = δmax − |uc| → solve the LMI at
-x(k) = [e, ỹ(k−1), ỹ(k)] (``every_step``), or reuse the last certified solution while
-θ̂ stays within ``theta_tol`` (relative) of the θ̂ it was solved for and
-x(k)ᵀQ⁻¹x(k) ≤ 1 (``cached``) → keep the last certified gain if the step is not
-certified (Theorem 2) → u = Kx + uc, saturate, plant step.
+x(k) = [e, ỹ(k−1), ỹ(k)] (``every_step``), or reuse the last certified solution
+(``cached``) while the model parameters of θ̂ that enter the LMI (f1, f2, g) stay within
+``theta_tol`` (relative) of those it was solved for and the cached point still strictly
+satisfies every LMI of this step's problem (Cholesky pivots,
+:func:`~hmc_jax.lmi._jax_api.still_feasible`): that holds the state inside the invariant
+ellipsoid, xᵀQ⁻¹x ≤ 1 − γ²dmax/a, and the input bound X₀ ≤ umax² for the current umax
+→ keep the last certified gain if the step is not certified (Theorem 2) → u = Kx + uc,
+saturate, plant step.
+
+Under ``cached`` only the (draw, channel) pairs that need a re-solve are solved: they
+are gathered into fixed-size slices (``cache_capacity``) and solved slice by slice in a
+``lax.while_loop`` whose trip count is the number of slices needed, so the cost follows
+the number of re-solves instead of the batch size (fixed shapes, no host round trip).
 
 Metrics are accumulated in the scan carry (no trajectory is stored unless asked), with
 the same definitions as :mod:`hmc_jax.metrics`.
@@ -29,7 +38,6 @@ import jax.numpy as jnp
 
 from . import charmodel, compensation, gray_id, noise, plant, tracking
 from .lmi import _jax_api as lmi_jax
-from .lmi._jax_linalg import spd_solve
 from .lmi._jax_problem import problem_from_arrays
 from .params import PlantParams
 
@@ -62,6 +70,7 @@ class EngineConfig(NamedTuple):
     theta_tol: float
     solver: lmi_jax.JaxConfig
     record: bool = False              # also return per-step trajectories
+    cache_capacity: int = 0           # cached: instances per solve slice (0: automatic)
 
 
 class Controls(NamedTuple):
@@ -98,7 +107,10 @@ class Channels(NamedTuple):
     K: jnp.ndarray                    # (C, 3) gain in use (last certified)
     certified_once: jnp.ndarray       # (C,) bool
     cache_theta: jnp.ndarray          # (C, 6) θ̂ of the cached solution
-    cache_Q: jnp.ndarray              # (C, 3, 3) Q of the cached (certified) solution
+    cache_Q: jnp.ndarray              # (C, 3, 3) the cached (certified) solution: Q,
+    cache_Y: jnp.ndarray              # (C, 1, 3) Y,
+    cache_a: jnp.ndarray              # (C,) a,
+    cache_X0: jnp.ndarray             # (C, 1, 1) Kothare's X₀ (zeros without input bound)
     cache_valid: jnp.ndarray          # (C,) bool
     warm: lmi_jax.WarmStart           # solver warm start (C, ...)
 
@@ -189,6 +201,7 @@ def init(cfg: EngineConfig, ctl: Controls, draw: Draw) -> Carry:
         window=win, e=jnp.zeros(C), y_prev=y_meas[idx], theta=ctl.prior.mean,
         K=jnp.zeros((C, 3)), certified_once=jnp.zeros(C, bool),
         cache_theta=ctl.prior.mean, cache_Q=jnp.broadcast_to(jnp.eye(3), (C, 3, 3)),
+        cache_Y=jnp.zeros((C, 1, 3)), cache_a=jnp.ones(C), cache_X0=jnp.zeros((C, 1, 1)),
         cache_valid=jnp.zeros(C, bool),
         warm=jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (C,) + v.shape),
                                     _warm_init(cfg, ctl)))
@@ -240,17 +253,24 @@ def _pre(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, k) -> _Pre:
     if cfg.resolve == "every_step":
         need = ~skip_bound
     else:
-        rel = jnp.max(jnp.abs(theta - ch.cache_theta) / jnp.maximum(jnp.abs(ch.cache_theta),
-                                                                     1e-12), axis=-1)
-        Qinv_x, ok = spd_solve(ch.cache_Q, x)
-        inside = ok & (jnp.einsum("ci,ci->c", x, Qinv_x) <= 1.0)
-        need = ~(ch.cache_valid & (rel <= cfg.theta_tol) & inside) & ~skip_bound
+        # only f1, f2, g enter the LMI (A, B); m1, m2, Δ act through uc and umax, which
+        # the feasibility test below sees
+        th, th0 = theta[:, :3], ch.cache_theta[:, :3]
+        rel = jnp.max(jnp.abs(th - th0) / jnp.maximum(jnp.abs(th0), 1e-12), axis=-1)
+        feasible = jax.vmap(
+            lambda A_, B_, x_, u_, y_, Q_, Y_, a_, X_: lmi_jax.still_feasible(
+                _problem(cfg, ctl, A_, B_, x_, u_, y_), Q_, Y_, a_, X_, cfg.solver))(
+            A, B, x, umax, ymax, ch.cache_Q, ch.cache_Y, ch.cache_a, ch.cache_X0)
+        need = ~(ch.cache_valid & (rel <= cfg.theta_tol) & feasible) & ~skip_bound
     return _Pre(theta, uc, umax, x, A, B, ymax, need, skip_bound)
 
 
 class _Sol(NamedTuple):
     K: jnp.ndarray          # (3,)
     Q: jnp.ndarray          # (3, 3)
+    Y: jnp.ndarray          # (1, 3)
+    a: jnp.ndarray          # ()
+    X0: jnp.ndarray         # (1, 1)
     certified: jnp.ndarray  # () bool
     warm: lmi_jax.WarmStart
 
@@ -279,10 +299,59 @@ def _solve_batch(cfg: EngineConfig, ctl: Controls, pre: _Pre, warm):
 
     def one(A, B, x, umax, ymax, w):
         res, w_next = lmi_jax.solve(_problem(cfg, ctl, A, B, x, umax, ymax), w, cfg.solver)
-        return _Sol(K=res.K[0], Q=res.Q, certified=res.status == lmi_jax.CERTIFIED_CODE,
-                    warm=w_next)
+        return _Sol(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
+                    certified=res.status == lmi_jax.CERTIFIED_CODE, warm=w_next)
 
     return jax.vmap(jax.vmap(one))(pre.A, pre.B, pre.x, pre.umax, pre.ymax, warm)
+
+
+def _capacity(cfg: EngineConfig, total: int) -> int:
+    if cfg.cache_capacity > 0:
+        return min(cfg.cache_capacity, total)
+    return max(1, min(total, -(-total // 16)))  # a sixteenth of the batch, rounded up
+
+
+def _solve_needed(cfg: EngineConfig, ctl: Controls, pre: _Pre, warm):
+    """The solves of the (draw, channel) pairs with ``pre.need`` only (``cached``).
+
+    The pairs are flattened, the needed ones moved to the front (a stable argsort), and
+    solved ``cap`` at a time in a ``lax.while_loop`` running ``⌈count/cap⌉`` slices;
+    results are scattered back (out-of-range indices dropped). Pairs not solved get
+    zeros with ``certified = False`` (``_post`` ignores them: ``solved`` is False).
+    """
+    D, C = pre.need.shape
+    total = D * C
+    cap = _capacity(cfg, total)
+    n_slices = -(-total // cap)
+    flat = lambda t: t.reshape((total,) + t.shape[2:])  # noqa: E731
+    inputs = (flat(pre.A), flat(pre.B), flat(pre.x), flat(pre.umax), flat(pre.ymax),
+              jax.tree_util.tree_map(flat, warm))
+    need = flat(pre.need)
+    count = jnp.sum(need)
+    order = jnp.argsort(~need, stable=True)
+    order = jnp.concatenate([order, jnp.full(n_slices * cap - total, total, order.dtype)])
+
+    def one(A, B, x, umax, ymax, w):
+        res, w_next = lmi_jax.solve(_problem(cfg, ctl, A, B, x, umax, ymax), w, cfg.solver)
+        return _Sol(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
+                    certified=res.status == lmi_jax.CERTIFIED_CODE, warm=w_next)
+
+    shapes = jax.eval_shape(jax.vmap(one), *inputs)
+    out0 = jax.tree_util.tree_map(lambda sd: jnp.zeros(sd.shape, sd.dtype), shapes)
+
+    def body(carry):
+        r, out = carry
+        pos = r * cap + jnp.arange(cap)
+        ids = jax.lax.dynamic_slice(order, (r * cap,), (cap,))
+        ids = jnp.where(pos < count, ids, total)  # not needed: gathered clipped, dropped
+        args = jax.tree_util.tree_map(lambda t: t.at[ids].get(mode="clip"), inputs)
+        sol = jax.vmap(one)(*args)
+        out = jax.tree_util.tree_map(lambda o, v: o.at[ids].set(v, mode="drop"), out, sol)
+        return r + 1, out
+
+    rounds = (count + cap - 1) // cap
+    _, out = jax.lax.while_loop(lambda c: c[0] < rounds, body, (jnp.asarray(0), out0))
+    return jax.tree_util.tree_map(lambda t: t.reshape((D, C) + t.shape[1:]), out)
 
 
 def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol, k):
@@ -315,6 +384,9 @@ def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol
         theta=pre.theta, K=K, certified_once=ch.certified_once | cert,
         cache_theta=jnp.where(cert[:, None], pre.theta, ch.cache_theta),
         cache_Q=jnp.where(cert[:, None, None], sol.Q, ch.cache_Q),
+        cache_Y=jnp.where(cert[:, None, None], sol.Y, ch.cache_Y),
+        cache_a=jnp.where(cert, sol.a, ch.cache_a),
+        cache_X0=jnp.where(cert[:, None, None], sol.X0, ch.cache_X0),
         cache_valid=ch.cache_valid | cert,
         warm=jax.tree_util.tree_map(
             lambda new, old: jnp.where(solved.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
@@ -346,18 +418,10 @@ def step(cfg: EngineConfig, ctl: Controls, draws: Draw, carry: Carry, k):
     """One control period for a batch of draws (leading axis on draws and carry)."""
     pre = jax.vmap(lambda d, c: _pre(cfg, ctl, d, c, k))(draws, carry)
 
-    def solve(_):
-        return _solve_batch(cfg, ctl, pre, carry.ch.warm)
-
-    def skip(_):
-        return jax.eval_shape(solve, None)
-
     if cfg.resolve == "cached":
-        sol = jax.lax.cond(jnp.any(pre.need), solve,
-                           lambda _: jax.tree_util.tree_map(
-                               lambda s: jnp.zeros(s.shape, s.dtype), skip(None)), None)
+        sol = _solve_needed(cfg, ctl, pre, carry.ch.warm)
     else:
-        sol = solve(None)
+        sol = _solve_batch(cfg, ctl, pre, carry.ch.warm)
     return jax.vmap(lambda d, c, p, s: _post(cfg, ctl, d, c, p, s, k))(draws, carry, pre, sol)
 
 

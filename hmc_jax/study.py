@@ -238,6 +238,10 @@ class LMISection:
                             "keep the last certified solution while theta stays within theta_tol")
     theta_tol: float = spec(1e-3, lo=0.0, hi=1.0, doc="relative tolerance on the identified "
                                                       "theta for re-using a cached LMI solution")
+    iterations: int = spec(16, lo=1, hi=100, doc="interior-point iterations per solve of the "
+                                                "batched engine (warm-started each step; a "
+                                                "step that ends uncertified keeps the last "
+                                                "certified gain and is counted)")
 
 
 #: Distributions of a dispersed parameter and the keys each one takes.

@@ -25,7 +25,7 @@ def setup():
     st = study.load(TINY)
     table = dispersions.sample(st, range(3), seed=7, total=6)
     studies, batch = draw_inputs(st, table, [0, 1, 2], seed=7)
-    cfg = assemble.engine_config(st, record=True)
+    cfg = assemble.engine_config(st, resolve="every_step", record=True)
     ctl = assemble.controls(st)
     out = engine.run_jit(cfg, ctl, batch)
     return st, table, studies, batch, cfg, ctl, out
@@ -80,3 +80,24 @@ def test_cached_policy_resolves_less_and_still_meets_the_bounds(setup):
     assert res_cached < res_every
     rows = outcome_rows(outc, st, np.arange(3))
     assert (rows["max_abs_de_deg"] <= 30.0).all()
+
+
+def test_a_draw_does_not_depend_on_its_batch_mates(setup):
+    """Draw 1 with other batch-mates (draws 2 and 0 instead of 0 and 2, same batch size
+    and position) is bitwise the same run: each element of the batched interior-point
+    loop stops on its own budget and convergence. Alone (a batch of one: a different
+    compiled program) it agrees to 1e-5 rad: XLA's rounding differs with the batch
+    size, and where the LMI's optimal face is flat in K (docs/lmi.md) a last-bit change
+    of the iterates moves the returned gain along that face."""
+    st, table, studies, batch, cfg, ctl, out = setup
+    import jax
+    swapped = jax.tree_util.tree_map(lambda v: v[np.array([2, 1, 0])], batch)
+    out_s = engine.run_jit(cfg, ctl, swapped)
+    one = jax.tree_util.tree_map(lambda v: v[1:2], batch)
+    out1 = engine.run_jit(cfg, ctl, one)
+    for name in ("angles", "delta_cmd", "K"):
+        ref = np.asarray(out.trajectory[name])[:, 1]
+        np.testing.assert_array_equal(np.asarray(out_s.trajectory[name])[:, 1], ref,
+                                      err_msg=name)
+    np.testing.assert_allclose(np.asarray(out1.trajectory["angles"])[:, 0],
+                               np.asarray(out.trajectory["angles"])[:, 1], rtol=0, atol=1e-5)

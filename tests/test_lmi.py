@@ -470,3 +470,24 @@ def test_solve_time_per_step():
     print(f"\nLMI step: median solve {1e3 * np.median(times):.1f} ms, "
           f"median robust_gain call {1e3 * np.median(wall):.1f} ms")
     assert np.median(times) < 0.25
+
+
+def test_solver_panic_is_reported(monkeypatch):
+    """A Rust panic of Clarabel arrives as pyo3_runtime.PanicException, a BaseException
+    that is not an Exception: it too becomes "solver_error", while Ctrl-C propagates."""
+    comp = lmi_cvxpy.compiled(_alpha_data())
+    PanicException = type("PanicException", (BaseException,), {})
+
+    def panic(*args, **kwargs):
+        raise PanicException("index out of bounds")
+
+    monkeypatch.setattr(comp.problem, "solve", panic)
+    res = alpha_gain()
+    assert res.status == SOLVER_ERROR and "PanicException" in res.solver_status
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(comp.problem, "solve", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        alpha_gain()

@@ -318,3 +318,46 @@ def test_input_errors_are_raised_before_compiling():
         robust_gain(A, B, x, WX, WU, backend="jax", solver_opts={"max_iters": 3}, **kw)
     with pytest.raises(LMIInputError, match="backend='jax'"):
         robust_gain(A[0], B[0], x[0], WX, WU, warm=object())
+
+
+@pytest.mark.timeout(300)
+def test_still_feasible_matches_numpy_eigenvalues(paper):
+    """The cache test (Cholesky pivots of every LMI at a stored point) against numpy
+    eigenvalues of the ``lmi_blocks`` matrices: a certified solution passes for its own
+    problem; it fails when the state leaves the invariant ellipsoid (x scaled by 1.5:
+    the optimum puts x on the h2 boundary) and when the input bound drops below
+    sqrt(X₀); in every case its verdict equals the sign of the smallest eigenvalue."""
+    from hmc_jax.lmi._jax_api import still_feasible
+    from hmc_jax.lmi._jax_problem import problem_from_arrays
+
+    jr = paper["jax"]
+    cert = np.where(status_names(jr.status) == "certified")[0][:8]
+    check = jax.jit(lambda p, Q, Y, a, X0: still_feasible(p, Q, Y, a, X0))
+    verdicts = []
+    for i in cert:
+        Q, Y, a, X0 = (np.asarray(f[i]) for f in (jr.Q, jr.Y, jr.a, jr.X0))
+        for x_scale, u_scale in ((1.0, 1.0), (1.5, 1.0), (1.0, 0.5)):
+            x = paper["x"][i] * x_scale
+            umax = np.array([paper["umax"][i] * u_scale])
+            if u_scale < 1.0:  # below the bound the stored X₀ implies
+                umax = np.array([0.5 * np.sqrt(X0[0, 0])])
+            prob = problem_from_arrays(paper["A"][i][None], paper["B"][i][None], x, WX, WU,
+                                       **paper_kw(umax, paper["ymax"][i]))
+            ok = bool(check(prob, Q, Y, a, X0))
+            lam = _numpy_min_eig_at(paper["A"][i], paper["B"][i], x, umax,
+                                    paper["ymax"][i], Q, Y, a, X0)
+            assert ok == (lam > 0.0), (i, x_scale, u_scale, lam)
+            verdicts.append((x_scale, u_scale, ok))
+    own = [ok for xs, us, ok in verdicts if xs == 1.0 and us == 1.0]
+    assert all(own)
+    assert not any(ok for xs, us, ok in verdicts if us < 1.0)
+    assert not all(ok for xs, us, ok in verdicts if xs > 1.0)
+
+
+def _numpy_min_eig_at(A, B, x, umax, ymax, Q, Y, a, X0):
+    """Smallest eigenvalue (numpy) of every normalised LMI at a caller-units point."""
+    data, s, w = normalised_problem(A, B, x, WX, WU, **paper_kw(umax, ymax))
+    Xn = np.diag(1 / umax) @ X0 @ np.diag(1 / umax)
+    blocks = lmi_blocks(data, Q / s**2, Y / s**2, float(a) / (w * s) ** 2, Xn, np.block)
+    eigs = [np.linalg.eigvalsh(symmetrise(M))[0] for M in blocks.values()]
+    return min(eigs + [np.linalg.eigvalsh(Q / s**2)[0]])

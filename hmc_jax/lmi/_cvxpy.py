@@ -112,6 +112,19 @@ def _set(param, value) -> None:
         param.value = np.asarray(value, dtype=np.float64).reshape(param.shape)
 
 
+def _solver_failure(exc: BaseException) -> bool:
+    """A failure of the solve itself, recorded as ``solver_error``, not raised.
+
+    Clarabel's Rust panics reach Python as ``pyo3_runtime.PanicException``, which
+    derives from ``BaseException`` (not ``Exception``) and cannot be imported by name;
+    Ctrl-C and ``SystemExit`` still propagate.
+    """
+    if isinstance(exc, (cp.error.SolverError, ArithmeticError, ValueError,
+                        np.linalg.LinAlgError)):
+        return True
+    return type(exc).__name__ == "PanicException"
+
+
 def solve(
     data: LMIData, margin: float, solver_opts: Optional[Mapping[str, Any]] = None
 ) -> tuple[str, Optional[tuple], float]:
@@ -142,7 +155,9 @@ def solve(
             warnings.simplefilter("ignore", UserWarning)
             comp.problem.solve(solver=cp.CLARABEL, **opts)
         raw = str(comp.problem.status)
-    except (cp.error.SolverError, ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+    except BaseException as exc:  # noqa: BLE001 - see _solver_failure
+        if not _solver_failure(exc):
+            raise
         raw = f"solver_error: {type(exc).__name__}: {exc}"
     seconds = time.perf_counter() - t0
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from . import _jax_ipm
 from ._jax_ipm import IPMConfig
-from ._jax_linalg import min_eig, spd_solve
+from ._jax_linalg import is_pd, min_eig, spd_solve
 from ._jax_problem import (
     JaxProblem,
     affine_blocks,
@@ -151,6 +151,33 @@ def certificate_jax(st, data, v, sweeps: int):
         keys = [nm for nm in names if mats[nm].shape[-1] == k]
         eig.update(zip(keys, min_eig(jnp.stack([mats[nm] for nm in keys]), sweeps)))
     return names, jnp.stack([eig[nm] for nm in names])
+
+
+def still_feasible(problem: JaxProblem, Q, Y, a, X0, config: JaxConfig = JaxConfig()):
+    """Whether a point ``(Q, Y, a, X₀)`` (caller's units) strictly satisfies every LMI of
+    ``problem``: the test of a cached solution against the current step's data.
+
+    Each LMI matrix (and ``Q̃``) at the point, in ``problem``'s normalisation, must have a
+    full set of positive Cholesky pivots (plain jnp): by Sylvester's criterion this is
+    exactly positive definiteness, the same inertia the eigenvalue certificate tests,
+    at a fraction of its cost. It covers the state leaving the invariant ellipsoid (the
+    ``h2`` LMI is ``xᵀQ⁻¹x ≤ 1 − γ²dmax/a``), a tighter input bound (``input_bound``:
+    ``X₀_ii ≤ umax_i²``) and a changed model (``dissipation``, ``output``). Jittable
+    and vmappable; ``False`` for non-finite input.
+    """
+    st = structure(problem)
+    data, s, w = normalise(problem, config.x_floor)
+    X = None
+    if st.has_umax:
+        iu = 1.0 / problem.umax
+        X = iu[:, None] * X0 * iu[None, :]
+    v = pack(st, Q / s**2, Y / s**2, a / (w**2 * s**2), X)
+    mats = block_matrices(st, data, v)
+    mats["Q"] = Q / s**2
+    ok = jnp.all(jnp.isfinite(v))
+    for M in mats.values():
+        ok = ok & jnp.all(is_pd(jnp.where(jnp.isfinite(M), M, -1.0), config.ipm.unroll))
+    return ok
 
 
 def _warm_point(st, prob: JaxProblem, warm: WarmStart, s, w):

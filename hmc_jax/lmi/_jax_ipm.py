@@ -32,7 +32,7 @@ Farkas certificate, ``−tr(F₀Z) > 0`` with ``‖𝒜*(Z)‖ ≤ inf_tol·(−
 Start points. Cold (the rule of SDPT3, Toh, Todd & Tütüncü 1999): ``v₀ = 0``,
 ``S₀ = ζI``, ``Z₀ = ξI``. Warm (``v₀`` of a previous solve): ``S₀ = F(v₀)``, shifted
 by a multiple of ``I`` if that is not positive definite; ``Z₀`` the previous dual
-blocks when given, else ``S₀⁻¹/t`` with the most central ``t`` for ``S₀``. A warm start
+blocks when given, else ``S₀⁻¹/t`` with ``ν/t = warm_gap·ã₀``. A warm start
 whose gap is already within 10× of ``warm_gap`` begins with one pure centring step
 (``σ = 1``). The first primal-feasible iterate with relative gap ``≤ warm_gap`` (after
 at least one step of a warm start) is kept as the next warm start: a point near the
@@ -80,6 +80,10 @@ class IPMConfig(NamedTuple):
             loops over the static size (True: about 1.5× faster to run, for long
             campaigns) or as ``lax.fori_loop`` (False, the default: compiles about 3×
             faster, ~8 s instead of ~25 s here; docs/lmi.md).
+        cold_iter: budget of a cold start with ``loop="while"`` (0: ``max_iter``), so a
+            small warm budget ``max_iter`` still lets the first solve converge. Under
+            ``vmap`` each element stops on its own budget and convergence; the batch
+            runs while any element does.
     """
 
     max_iter: int = 30
@@ -97,6 +101,7 @@ class IPMConfig(NamedTuple):
     jacobi_sweeps: int = 8
     loop: str = "while"
     unroll: bool = False
+    cold_iter: int = 0
 
 
 class IPMState(NamedTuple):
@@ -229,9 +234,8 @@ def init_state(groups, v0, warm, Z_warm, Z_ok, cfg: IPMConfig, a_index: int) -> 
     """Start point (module docstring); ``warm``, ``Z_ok``: traced booleans.
 
     Cold: ``ζ = max(10, ‖F₀‖_F, max_j ‖F_j‖_F)``, ``ξ = max(10, ν·max_j (1+|c_j|)/
-    (1+‖F_j‖_F))``. Warm without ``Z``: ``t = cᵀH⁻¹g / cᵀH⁻¹c`` with ``H``, ``g`` the
-    Hessian and negative gradient of ``−log det S`` at ``S₀`` (the ``t`` for which
-    ``S₀`` is most central), ``Z₀ = S₀⁻¹/t``.
+    (1+‖F_j‖_F))``. Warm without ``Z``: ``Z₀ = S₀⁻¹/t`` with ``t = ν/(warm_gap·ã₀)``
+    (a central pair whose relative gap is ``warm_gap``).
     """
     N = v0.shape[0]
     c = _e(N, a_index, v0.dtype)
@@ -258,9 +262,10 @@ def init_state(groups, v0, warm, Z_warm, Z_ok, cfg: IPMConfig, a_index: int) -> 
 
     fac, _ = _inv_factors(Sw, u)
     Sinv = [f[1] for f in fac]
-    solve, _ = _chol_solver(_schur(groups, Sinv, Sinv), u)
-    uc, ub = solve(c), solve(_adj(groups, Sinv))
-    t = jnp.where(c @ ub > 0.0, (c @ ub) / jnp.maximum(c @ uc, 1e-300), 1.0)
+    # no dual blocks given: Z₀ = S₀⁻¹/t puts (S₀, Z₀) on the central path (S Z = I/t);
+    # t makes the gap ν/t equal to warm_gap·ã₀, where a warm start is taken (closed
+    # form, no Schur complement: the engine always hands Z on, this is the rare rest)
+    t = nu / jnp.maximum(cfg.warm_gap * jnp.abs(v0[a_index]), 1e-300)
     t = jnp.clip(t, 1e-8, 1e12)
     Zw = tuple(jnp.where(Z_ok, Zo, Si / t) for Si, Zo in zip(Sinv, Z_warm))
 
@@ -370,8 +375,10 @@ def run(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int) -> IPMState
     if cfg.loop != "while":
         raise ValueError(f"loop: got {cfg.loop!r}, allowed 'while' or 'fori'")
 
+    budget = cfg.cold_iter if cfg.cold_iter > 0 else cfg.max_iter
+
     def cond(carry):
         k, s = carry
-        return (k < cfg.max_iter) & ~s.done
+        return (k < jnp.where(s.warm, cfg.max_iter, budget)) & ~s.done
 
     return jax.lax.while_loop(cond, lambda cr: (cr[0] + 1, body(cr[1])), (0, st))[1]
