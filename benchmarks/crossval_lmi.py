@@ -21,6 +21,7 @@ compile times.
 from __future__ import annotations
 
 import argparse
+import sys
 import json
 import time
 
@@ -295,6 +296,22 @@ def run(n: int, seed: int, unroll: bool) -> dict:
         "time_jax_warm_first_call_s": t_warm_first,
         "jax_traces": dict(_jax_batch.TRACE_COUNT),
     })
+    # --- the verdict (the criteria of issue 3, K restated where K is determined)
+    clean = (raw == "optimal") | (raw == "infeasible")
+    det = opt & (kappa >= 1e-2)
+    checks = {
+        "no_jax_certified_point_fails_numpy_eig": bad_cert == 0,
+        "statuses_agree_where_clarabel_decides_cleanly":
+            bool(np.all(jst[clean] == np.asarray(cvx_status)[clean])),
+        "infeasible_agree": bool(np.all((jst == "infeasible")[cvx_status == "infeasible"]
+                                        | ~clean[cvx_status == "infeasible"])),
+        "a_within_1e-4_where_clarabel_optimal": bool(np.all(ea[opt] <= 1e-4)),
+        "K_within_1e-3_vs_accurate_where_determined_(kappa>=1e-2)":
+            bool(np.all(eK_acc[det] <= 1e-3)),
+    }
+    out["verdict"] = {"checks": checks, "n_K_determined": int(det.sum()),
+                      "n_K_not_determined_(kappa<1e-2)": int((opt & ~(kappa >= 1e-2)).sum()),
+                      "passed": bool(all(checks.values()))}
     return out
 
 
@@ -312,6 +329,11 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             f.write(text + "\n")
+    if not out["verdict"]["passed"]:
+        failed = [k for k, v in out["verdict"]["checks"].items() if not v]
+        print(f"cross-validation FAILED: {', '.join(failed)}", file=sys.stderr)
+        sys.exit(1)
+    print("cross-validation passed", file=sys.stderr)
 
 
 if __name__ == "__main__":
