@@ -24,13 +24,15 @@ import argparse
 import sys
 import json
 import time
+from pathlib import Path
 
 import cvxpy as cp
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-import hmc_jax  # noqa: F401  (enables float64)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import hmc_jax  # noqa: F401,E402  (enables float64)
 from hmc_jax import tracking
 from hmc_jax.lmi import (
     ACCURATE_SOLVER_OPTS,
@@ -297,14 +299,15 @@ def run(n: int, seed: int, unroll: bool) -> dict:
         "jax_traces": dict(_jax_batch.TRACE_COUNT),
     })
     # --- the verdict (the criteria of issue 3, K restated where K is determined)
-    clean = (raw == "optimal") | (raw == "infeasible")
+    # Clarabel's "uncertified" (its point fails the eigenvalue check) and "solver_error"
+    # decide nothing: they are counted in the confusion table, not compared
     det = opt & (kappa >= 1e-2)
+    cs = np.asarray(cvx_status)
     checks = {
         "no_jax_certified_point_fails_numpy_eig": bad_cert == 0,
-        "statuses_agree_where_clarabel_decides_cleanly":
-            bool(np.all(jst[clean] == np.asarray(cvx_status)[clean])),
-        "infeasible_agree": bool(np.all((jst == "infeasible")[cvx_status == "infeasible"]
-                                        | ~clean[cvx_status == "infeasible"])),
+        "jax_certifies_where_clarabel_certifies": bool(np.all(jst[cs == "certified"] == "certified")),
+        "jax_infeasible_where_clarabel_infeasible":
+            bool(np.all(jst[cs == "infeasible"] == "infeasible")),
         "a_within_1e-4_where_clarabel_optimal": bool(np.all(ea[opt] <= 1e-4)),
         "K_within_1e-3_vs_accurate_where_determined_(kappa>=1e-2)":
             bool(np.all(eK_acc[det] <= 1e-3)),

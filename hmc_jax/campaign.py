@@ -223,6 +223,11 @@ def _run_chunk(study, table, ids, size, seed, cfg, ctl) -> pd.DataFrame:
         rows = pd.DataFrame({"draw": ids, "status": f"error: {type(exc).__name__}: {exc}",
                              "passed": False})
     rows.insert(1, "seed", seed)
+    # where the draw ran: a replay in a batch of the same size at the same position runs
+    # the same compiled arithmetic, bitwise (tests/test_engine.py); a batch of one agrees
+    # only to ~1e-5 rad (docs/engine.md)
+    rows["batch_size"] = size
+    rows["batch_index"] = np.arange(len(ids))
     params = table.set_index("draw").loc[list(ids)].reset_index(drop=True)
     return pd.concat([rows.iloc[:, :2], params, rows.iloc[:, 2:]], axis=1)
 

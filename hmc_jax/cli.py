@@ -51,7 +51,12 @@ def _cmd_run(args) -> int:
 def _cmd_campaign(args) -> int:
     from .campaign import run_campaign
     traj = [int(t) for t in args.trajectories.split(",") if t.strip()] if args.trajectories else []
-    path = run_campaign(args.study, args.out, draws=args.draws, chunk=args.chunk,
+    out = args.out
+    if out is None:  # default: runs/<study name>/ (the study is validated here first)
+        from .study import load
+        out = Path("runs") / load(args.study).study.name
+        print(f"{args.study} -> {out}", file=sys.stderr)
+    path = run_campaign(args.study, out, draws=args.draws, chunk=args.chunk,
                         seed=args.seed, trajectories=traj, progress=not args.quiet)
     import pandas as pd
     df = pd.read_parquet(path)
@@ -77,7 +82,8 @@ def main(argv=None) -> int:
     r.set_defaults(fn=_cmd_run)
     c = sub.add_parser("campaign", help="Monte Carlo campaign of a study's dispersions")
     c.add_argument("study", help="study TOML file with [campaign] and [dispersions]")
-    c.add_argument("--out", required=True, help="campaign folder (resumed if it holds this campaign)")
+    c.add_argument("--out", default=None, help="campaign folder, resumed if it holds this "
+                   "campaign (default: runs/<study name>)")
     c.add_argument("--draws", type=int, default=None, help="number of draws (default: the study's)")
     c.add_argument("--chunk", type=int, default=None, help="draws per compiled batch")
     c.add_argument("--seed", type=int, default=None, help="campaign seed (default: the study's)")

@@ -1,0 +1,343 @@
+"""Statistics of a campaign, from its per-draw table (``draws.parquet``) and study alone.
+
+Requirements (the paper's claims, :func:`hmc_jax.metrics.claims`, one column each): a
+draw meets a requirement when its metric is within the bound and the draw's status is
+``ok`` (a NaN, diverged or never-certified draw fails every requirement: it is a
+result, not a gap). Plant channels a study does not simulate are left out.
+
+Intervals, for k passes out of n draws:
+
+- pass rate: two-sided 95 % Clopper-Pearson, ``scipy.stats.binomtest(k, n)
+  .proportion_ci(0.95, "exact")``;
+- failure probability, one-sided 95 % upper bound: the upper end of the two-sided
+  90 % Clopper-Pearson interval of the failure count, ``beta.ppf(0.95, f + 1, n − f)``
+  (for f = 0 that is ``1 − 0.05^{1/n}``, the "rule of three" ≈ 3/n);
+- zero-failure draws needed to show reliability R with confidence C:
+  ``n = ⌈ln(1 − C)/ln R⌉`` (59 for 95 %/95 %).
+
+Order-statistic tolerance bound (distribution free): the smallest order statistic
+``X_(r)`` with ``P(X_(r) ≥ q_p) ≥ C``, where ``q_p`` is the p-quantile, i.e. the
+smallest ``r`` with ``binom.cdf(r − 1, n, p) ≥ C``; None when n is too small.
+
+Sensitivity: Spearman rank correlation (``scipy.stats.spearmanr``) and partial rank
+correlation (PRCC: the Pearson correlation of the residuals of the ranks of parameter
+i and of the output after a least-squares fit on the ranks of the other parameters;
+Marino et al. 2008, J. Theor. Biol. 254:178).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from .errors import HmcError
+from .study import Study, load
+
+CONFIDENCE = 0.95
+PERCENTILES = (50.0, 90.0, 99.0, 99.73)
+#: columns the analysis needs in every campaign table
+REQUIRED_COLUMNS = ("draw", "seed", "status", "passed", "alpha_err_deg", "max_abs_alpha_deg",
+                    "max_abs_de_deg", "max_abs_wy_deg_s", "lmi_resolves",
+                    "lmi_fallback_steps", "lmi_uncertified_steps")
+
+
+class AnalysisError(HmcError):
+    """A folder or table that cannot be analysed (exit 2)."""
+
+
+@dataclass(frozen=True)
+class Requirement:
+    name: str
+    column: str
+    bound: float
+    text: str
+
+
+def requirements(study: Study) -> list[Requirement]:
+    """The paper's claims as (name, metric column, upper bound), for the study's plant."""
+    dmax, tol, wmax = study.mpc.delta_max_deg, 0.5, 60.0
+    reqs = [Requirement("alpha_tracking", "alpha_err_deg", tol,
+                        f"|α − αc| ≤ {tol:g}° after {study.sim.settle_s:g} s")]
+    nonlinear = study.sim.plant == "nonlinear"
+    if nonlinear:
+        reqs += [Requirement("phi_tracking", "phi_err_deg", tol,
+                             f"|φ − φc| ≤ {tol:g}° after {study.sim.settle_s:g} s"),
+                 Requirement("beta_near_zero", "beta_max_after_settle_deg", tol,
+                             f"|β| ≤ {tol:g}° after {study.sim.settle_s:g} s")]
+    for s, nm in (("de", "δe"), ("da", "δa"), ("dr", "δr")):
+        if nonlinear or s == "de":
+            reqs.append(Requirement(f"input_{s}", f"max_abs_{s}_deg", dmax,
+                                    f"commanded |{nm}| ≤ {dmax:g}°"))
+    for w, nm in (("wx", "ωx"), ("wy", "ωy"), ("wz", "ωz")):
+        if nonlinear or w == "wy":
+            reqs.append(Requirement(f"rate_{w}", f"max_abs_{w}_deg_s", wmax,
+                                    f"|{nm}| ≤ {wmax:g} °/s"))
+    amax = study.model.alpha.angle_max_deg
+    if amax is not None:
+        reqs.append(Requirement("alpha_bound", "max_abs_alpha_deg", amax, f"|α| ≤ {amax:g}°"))
+    return reqs
+
+
+# ----------------------------------------------------------------------------- loading
+def load_campaign(folder: str | Path) -> tuple[pd.DataFrame, Study, dict]:
+    """``(draws table, study, manifest)`` of a complete campaign folder, or AnalysisError."""
+    folder = Path(folder)
+    man_p, tab_p, st_p = folder / "manifest.json", folder / "draws.parquet", folder / "study.toml"
+    if not folder.is_dir():
+        raise AnalysisError(f"campaign folder {str(folder)!r}: not a directory")
+    if not man_p.exists() or not st_p.exists():
+        raise AnalysisError(f"campaign folder {str(folder)!r}: no manifest.json and study.toml, "
+                            "not a campaign folder (hmc-jax campaign writes them)")
+    manifest = json.loads(man_p.read_text())
+    n = manifest.get("identity", {}).get("draws")
+    if manifest.get("status") != "complete" or not tab_p.exists():
+        done = 0
+        for f in sorted((folder / "chunks").glob("draws-*.parquet")):
+            done += len(pd.read_parquet(f, columns=["draw"]))
+        raise AnalysisError(
+            f"campaign folder {str(folder)!r} is incomplete: {done} of {n} draws finished; "
+            "rerun the same hmc-jax campaign command to finish it (no report is built from "
+            "partial data)")
+    df = pd.read_parquet(tab_p)
+    check_table(df, n)
+    return df, load(st_p), manifest
+
+
+def check_table(df: pd.DataFrame, n: int | None = None) -> None:
+    """Refuse a table with missing columns, duplicate draws or a wrong row count."""
+    missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
+    if missing:
+        raise AnalysisError(f"draws table: missing columns {missing!r} "
+                            f"(a campaign table has {list(REQUIRED_COLUMNS)!r} and more)")
+    if df["draw"].duplicated().any():
+        raise AnalysisError("draws table: duplicated draw indices "
+                            f"{sorted(df.loc[df['draw'].duplicated(), 'draw'].tolist())[:5]!r}")
+    if n is not None and len(df) != n:
+        raise AnalysisError(f"draws table: {len(df)} rows, the manifest says {n} draws")
+
+
+def dispersed_columns(df: pd.DataFrame, manifest: dict | None = None) -> list[str]:
+    """Names of the dispersed parameters (the columns between ``seed`` and ``status``)."""
+    cols = list(df.columns)
+    i, j = cols.index("seed"), cols.index("status")
+    return [c for c in cols[i + 1:j] if df[c].nunique() > 1]
+
+
+# ----------------------------------------------------------------------------- intervals
+def clopper_pearson(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Two-sided exact (Clopper-Pearson) interval of a binomial proportion k/n."""
+    ci = stats.binomtest(int(k), int(n)).proportion_ci(confidence_level=confidence,
+                                                       method="exact")
+    return float(ci.low), float(ci.high)
+
+
+def failure_upper_bound(failures: int, n: int, confidence: float = CONFIDENCE) -> float:
+    """One-sided upper confidence bound on the failure probability (exact binomial)."""
+    if failures >= n:
+        return 1.0
+    return float(stats.beta.ppf(confidence, failures + 1, n - failures))
+
+
+def zero_failure_draws(reliability: float = 0.95, confidence: float = CONFIDENCE) -> int:
+    """Draws without a failure that show ``P(pass) ≥ reliability`` at ``confidence``."""
+    if not (0.0 < reliability < 1.0 and 0.0 < confidence < 1.0):
+        raise AnalysisError(f"reliability = {reliability!r}, confidence = {confidence!r}: "
+                            "both must lie in (0, 1)")
+    return int(math.ceil(math.log(1.0 - confidence) / math.log(reliability) - 1e-12))
+
+
+def tolerance_bound(values, p: float, confidence: float = CONFIDENCE):
+    """Distribution-free upper tolerance bound: the smallest order statistic that is
+    ≥ the p-quantile with probability ``confidence``; None if n is too small."""
+    x = np.sort(np.asarray(values, float))
+    x = x[np.isfinite(x)]
+    n = len(x)
+    if n == 0:
+        return None
+    r = np.arange(1, n + 1)
+    ok = stats.binom.cdf(r - 1, n, p) >= confidence
+    if not ok.any():
+        return None
+    return float(x[int(np.argmax(ok))])
+
+
+# ----------------------------------------------------------------------------- tables
+def requirement_table(df: pd.DataFrame, study: Study,
+                      confidence: float = CONFIDENCE) -> pd.DataFrame:
+    """Per requirement and for all together: passes, rate, interval, failure bound."""
+    ok = df["status"] == "ok"
+    n = len(df)
+    rows, every = [], ok.copy()
+    for r in requirements(study):
+        v = df[r.column] if r.column in df.columns else pd.Series(np.nan, index=df.index)
+        met = ok & (v <= r.bound)
+        every &= met
+        rows.append((r.name, r.text, met))
+    rows.append(("all", "every requirement above, status ok", every))
+    out = []
+    for name, text, met in rows:
+        k = int(met.sum())
+        lo, hi = clopper_pearson(k, n, confidence)
+        out.append({"requirement": name, "definition": text, "draws": n, "passed": k,
+                    "pass_rate": k / n, "ci_low": lo, "ci_high": hi,
+                    "failure_upper_bound": failure_upper_bound(n - k, n, confidence)})
+    return pd.DataFrame(out)
+
+
+def requirement_flags(df: pd.DataFrame, study: Study) -> pd.DataFrame:
+    """Boolean table: one column per requirement (and ``all``), one row per draw."""
+    ok = df["status"] == "ok"
+    flags = {}
+    for r in requirements(study):
+        v = df[r.column] if r.column in df.columns else pd.Series(np.nan, index=df.index)
+        flags[r.name] = ok & (v <= r.bound)
+    f = pd.DataFrame(flags)
+    f["all"] = f.all(axis=1)
+    return f
+
+
+def metric_columns(df: pd.DataFrame, study: Study) -> list[str]:
+    return [r.column for r in requirements(study) if r.column in df.columns]
+
+
+def percentiles(df: pd.DataFrame, columns, confidence: float = CONFIDENCE) -> pd.DataFrame:
+    """Percentiles (50, 90, 99, 99.73) and upper tolerance bounds of each metric."""
+    out = []
+    for c in columns:
+        x = df[c].to_numpy(float)
+        x = x[np.isfinite(x)]
+        row = {"metric": c, "n": len(x), "max": float(x.max()) if len(x) else None}
+        for p in PERCENTILES:
+            row[f"p{p:g}"] = float(np.percentile(x, p)) if len(x) else None
+            row[f"tol_p{p:g}_c{confidence:g}"] = tolerance_bound(x, p / 100.0, confidence)
+        out.append(row)
+    return pd.DataFrame(out)
+
+
+def lmi_health(df: pd.DataFrame, study: Study) -> pd.DataFrame:
+    """Share of uncertified steps, fallbacks and re-solves, per channel (and total)."""
+    steps = study.n_steps
+    out = []
+    for ch in list(study.channels) + ["all"]:
+        pre = "lmi_" if ch == "all" else f"{ch}_"
+        cols = {"uncertified": f"{pre}uncertified_steps", "fallback": f"{pre}fallback_steps",
+                "resolves": "lmi_resolves" if ch == "all" else f"{ch}_resolves"}
+        if not all(c in df.columns for c in cols.values()):
+            continue
+        k = steps * (len(study.channels) if ch == "all" else 1)
+        row = {"channel": ch, "channel_steps_per_draw": k}
+        for what, c in cols.items():
+            v = df[c].to_numpy(float)
+            row[f"{what}_share"] = float(v.sum() / (k * len(df)))
+            row[f"{what}_per_draw_max"] = float(v.max())
+            row[f"draws_with_{what}"] = int((v > 0).sum())
+        out.append(row)
+    return pd.DataFrame(out)
+
+
+def identification(df: pd.DataFrame, study: Study) -> pd.DataFrame:
+    """Final identified (f1, f2, g) against the true characteristic model, per channel."""
+    out = []
+    for ch in study.channels:
+        for p in ("f1", "f2", "g"):
+            h, t = f"{ch}_{p}_hat", f"{ch}_{p}_true"
+            if h not in df.columns or t not in df.columns:
+                continue
+            e = (df[h] - df[t]).to_numpy(float)
+            rel = np.abs(e) / np.maximum(np.abs(df[t].to_numpy(float)), 1e-300)
+            out.append({"channel": ch, "parameter": p, "error_median": float(np.nanmedian(e)),
+                        "abs_error_p90": float(np.nanpercentile(np.abs(e), 90)),
+                        "rel_error_median": float(np.nanmedian(rel)),
+                        "rel_error_max": float(np.nanmax(rel))})
+    return pd.DataFrame(out)
+
+
+def prcc(X: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Partial rank correlation of each column of X with y (module docstring)."""
+    R = np.column_stack([stats.rankdata(c) for c in X.T]).astype(float)
+    ry = stats.rankdata(y).astype(float)
+    n, k = R.shape
+    out = np.full(k, np.nan)
+    for i in range(k):
+        Z = np.column_stack([np.ones(n), np.delete(R, i, axis=1)])
+        bx = np.linalg.lstsq(Z, R[:, i], rcond=None)[0]
+        by = np.linalg.lstsq(Z, ry, rcond=None)[0]
+        ex, ey = R[:, i] - Z @ bx, ry - Z @ by
+        den = np.sqrt((ex @ ex) * (ey @ ey))
+        out[i] = (ex @ ey) / den if den > 0 else np.nan
+    return out
+
+
+def sensitivity(df: pd.DataFrame, params, outputs) -> pd.DataFrame:
+    """Spearman and PRCC of every dispersed parameter with every output (and p-values
+    of Spearman); outputs with no spread give NaN."""
+    X = df[list(params)].to_numpy(float)
+    out = []
+    for o in outputs:
+        y = df[o].to_numpy(float)
+        good = np.isfinite(y) & np.all(np.isfinite(X), axis=1)
+        if good.sum() < 4 or np.ptp(y[good]) == 0:
+            pr = np.full(len(params), np.nan)
+            sp = [(np.nan, np.nan)] * len(params)
+        else:
+            pr = prcc(X[good], y[good]) if len(params) < good.sum() - 2 else np.full(len(params), np.nan)
+            sp = [stats.spearmanr(X[good, i], y[good]) for i in range(len(params))]
+        for i, p in enumerate(params):
+            out.append({"output": o, "parameter": p, "spearman": float(sp[i][0]),
+                        "spearman_p": float(sp[i][1]), "prcc": float(pr[i])})
+    return pd.DataFrame(out)
+
+
+def worst_draws(df: pd.DataFrame, study: Study, folder: str | Path, k: int = 3) -> pd.DataFrame:
+    """The k worst draws of each requirement's metric, with the command replaying each."""
+    out = []
+    for r in requirements(study):
+        if r.column not in df.columns:
+            continue
+        worst = df.sort_values(r.column, ascending=False, na_position="first").head(k)
+        for _, row in worst.iterrows():
+            out.append({"requirement": r.name, "draw": int(row["draw"]),
+                        "value": float(row[r.column]), "bound": r.bound,
+                        "status": row["status"],
+                        "replay": f"hmc-jax replay {folder} --draw {int(row['draw'])}"})
+    return pd.DataFrame(out)
+
+
+def summary(folder: str | Path) -> dict:
+    """Every statistic of a complete campaign folder, JSON-ready."""
+    df, st, manifest = load_campaign(folder)
+    flags = requirement_flags(df, st)
+    params = dispersed_columns(df, manifest)
+    metrics = metric_columns(df, st)
+    fail = (~flags["all"]).astype(float)
+    sens = sensitivity(df.assign(failure=fail), params, metrics + ["failure"]) if params else \
+        pd.DataFrame(columns=["output", "parameter", "spearman", "spearman_p", "prcc"])
+    return {
+        "folder": str(folder), "study": st.study.name, "draws": len(df),
+        "identity": manifest.get("identity"),
+        "status_counts": {k: int(v) for k, v in df["status"].value_counts().items()},
+        "requirements": requirement_table(df, st).to_dict("records"),
+        "zero_failure_draws_95_95": zero_failure_draws(0.95, 0.95),
+        "percentiles": percentiles(df, metrics).to_dict("records"),
+        "lmi_health": lmi_health(df, st).to_dict("records"),
+        "identification": identification(df, st).to_dict("records"),
+        "dispersed": params,
+        "sensitivity": sens.to_dict("records"),
+        "top_sensitivities": top_sensitivities(sens, 3),
+        "worst_draws": worst_draws(df, st, folder).to_dict("records"),
+    }
+
+
+def top_sensitivities(sens: pd.DataFrame, k: int = 3) -> list[dict]:
+    """The k largest |PRCC| over (parameter, output) pairs, failure first if it has any."""
+    s = sens.dropna(subset=["prcc"]).copy()
+    if s.empty:
+        return []
+    s["abs_prcc"] = s["prcc"].abs()
+    return s.sort_values("abs_prcc", ascending=False).head(k)[
+        ["output", "parameter", "prcc", "spearman"]].to_dict("records")

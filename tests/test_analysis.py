@@ -1,0 +1,128 @@
+"""Campaign statistics (hmc_jax.analysis) against closed forms and scipy.
+
+References: the Clopper-Pearson limits as beta quantiles (Clopper & Pearson 1934:
+lower = Beta(α/2; k, n−k+1), upper = Beta(1−α/2; k+1, n−k)) and their k = 0, k = n
+closed forms; the 95 %/95 % zero-failure sample size 59 (Wilks 1941); the partial
+correlation of three variables from the pairwise correlations,
+r_xy·z = (r_xy − r_xz r_yz)/√((1 − r_xz²)(1 − r_yz²)), applied to ranks.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from hmc_jax import analysis
+from hmc_jax.study import load
+from pathlib import Path
+
+TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
+
+
+@pytest.mark.parametrize("k,n", [(0, 10), (3, 10), (10, 10), (497, 1000), (1, 59)])
+def test_clopper_pearson_equals_beta_quantiles(k, n):
+    lo, hi = analysis.clopper_pearson(k, n)
+    ref_lo = 0.0 if k == 0 else stats.beta.ppf(0.025, k, n - k + 1)
+    ref_hi = 1.0 if k == n else stats.beta.ppf(0.975, k + 1, n - k)
+    assert lo == pytest.approx(ref_lo, abs=1e-12)
+    assert hi == pytest.approx(ref_hi, abs=1e-12)
+    if k == 0:
+        assert hi == pytest.approx(1 - 0.025 ** (1 / n), rel=1e-10)
+    if k == n:
+        assert lo == pytest.approx(0.025 ** (1 / n), rel=1e-10)
+
+
+def test_zero_failures_rule_and_sample_size():
+    for n in (10, 59, 300, 1000):
+        assert analysis.failure_upper_bound(0, n) == pytest.approx(1 - 0.05 ** (1 / n), rel=1e-10)
+    assert analysis.zero_failure_draws(0.95, 0.95) == 59
+    assert analysis.zero_failure_draws(0.99, 0.95) == 299
+    assert analysis.failure_upper_bound(0, 59) <= 0.05 < analysis.failure_upper_bound(0, 58)
+    # one-sided 95 % bound = upper end of the two-sided 90 % exact interval
+    hi90 = stats.binomtest(7, 200).proportion_ci(0.90, "exact").high
+    assert analysis.failure_upper_bound(7, 200) == pytest.approx(hi90, rel=1e-10)
+    with pytest.raises(analysis.AnalysisError, match="reliability"):
+        analysis.zero_failure_draws(1.5, 0.95)
+
+
+def test_tolerance_bound_is_the_wilks_order_statistic():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=59)
+    assert analysis.tolerance_bound(x, 0.95) == pytest.approx(x.max())  # Wilks: max of 59
+    assert analysis.tolerance_bound(x[:58], 0.95) is None
+    # coverage by simulation: the bound exceeds the true 90 % quantile in ≥ 95 % of trials
+    q = stats.norm.ppf(0.90)
+    hits = [analysis.tolerance_bound(rng.normal(size=100), 0.90) >= q for _ in range(2000)]
+    assert np.mean(hits) >= 0.94
+
+
+def test_prcc_matches_the_three_variable_formula():
+    rng = np.random.default_rng(1)
+    n = 500
+    x = rng.normal(size=n)
+    z = 0.8 * x + 0.6 * rng.normal(size=n)   # correlated with x
+    y = np.exp(x) + 0.3 * rng.normal(size=n)  # monotone in x, not in z given x
+    got = analysis.prcc(np.column_stack([x, z]), y)
+    rx, rz, ry = (stats.rankdata(v) for v in (x, z, y))
+    r = np.corrcoef([rx, rz, ry])
+    ref_x = (r[0, 2] - r[0, 1] * r[1, 2]) / np.sqrt((1 - r[0, 1] ** 2) * (1 - r[1, 2] ** 2))
+    ref_z = (r[1, 2] - r[0, 1] * r[0, 2]) / np.sqrt((1 - r[0, 1] ** 2) * (1 - r[0, 2] ** 2))
+    assert got[0] == pytest.approx(ref_x, abs=1e-10)
+    assert got[1] == pytest.approx(ref_z, abs=1e-10)
+    assert got[0] > 0.75 and abs(got[1]) < 0.15     # z's Spearman is large, its PRCC is not
+    assert stats.spearmanr(z, y)[0] > 0.5
+
+
+def _table(n=40, seed=0):
+    rng = np.random.default_rng(seed)
+    kye = rng.uniform(22.79, 25.32, n)
+    df = pd.DataFrame({"draw": np.arange(n), "seed": 7, "kye": kye, "status": "ok"})
+    df["alpha_err_deg"] = 0.2 + 0.1 * (25.32 - kye)       # > 0.5 for kye < 22.32: none
+    df.loc[:4, "alpha_err_deg"] = 0.8                     # 5 planted failures
+    df["phi_err_deg"] = 0.01
+    df["beta_max_deg"] = df["beta_max_after_settle_deg"] = 0.02
+    df["max_abs_alpha_deg"] = 5.0
+    for s in ("de", "da", "dr"):
+        df[f"max_abs_{s}_deg"] = 10.0
+    for w in ("wx", "wy", "wz"):
+        df[f"max_abs_{w}_deg_s"] = 20.0
+    df.loc[5, "status"] = "diverged"                      # fails every requirement
+    df["passed"] = False
+    for c in ("lmi_resolves", "lmi_fallback_steps", "lmi_uncertified_steps"):
+        df[c] = 1
+    return df
+
+
+def test_requirement_table_counts_planted_failures():
+    st = load(TINY)
+    df = _table()
+    tab = analysis.requirement_table(df, st).set_index("requirement")
+    assert tab.loc["alpha_tracking", "passed"] == 40 - 6
+    assert tab.loc["phi_tracking", "passed"] == 39 and tab.loc["input_de", "passed"] == 39
+    assert tab.loc["all", "passed"] == 34
+    lo, hi = analysis.clopper_pearson(34, 40)
+    assert tab.loc["all", "ci_low"] == pytest.approx(lo) and tab.loc["all", "ci_high"] == pytest.approx(hi)
+    worst = analysis.worst_draws(df, st, "DIR", k=3)
+    w = worst[worst.requirement == "alpha_tracking"]
+    assert set(w["draw"]) <= {0, 1, 2, 3, 4} and w["replay"].iloc[0].startswith("hmc-jax replay DIR --draw ")
+
+
+def test_bad_folders_and_tables(tmp_path):
+    with pytest.raises(analysis.AnalysisError, match="not a directory"):
+        analysis.load_campaign(tmp_path / "nope")
+    with pytest.raises(analysis.AnalysisError, match="not a campaign folder"):
+        analysis.load_campaign(tmp_path)
+    (tmp_path / "study.toml").write_text(TINY.read_text())
+    (tmp_path / "chunks").mkdir()
+    (tmp_path / "manifest.json").write_text(json.dumps(
+        {"identity": {"draws": 6}, "status": "running"}))
+    _table().iloc[:2].to_parquet(tmp_path / "chunks" / "draws-000000-000001.parquet")
+    with pytest.raises(analysis.AnalysisError, match="incomplete: 2 of 6 draws"):
+        analysis.load_campaign(tmp_path)
+    with pytest.raises(analysis.AnalysisError, match=r"missing columns \['passed'\]"):
+        analysis.check_table(_table().drop(columns=["passed"]))
+    with pytest.raises(analysis.AnalysisError, match="rows, the manifest says"):
+        analysis.check_table(_table(), 41)
