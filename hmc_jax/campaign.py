@@ -238,16 +238,35 @@ def _host(tree):
 
 
 def trajectory(study: Study, table: pd.DataFrame, i: int, seed: int) -> pd.DataFrame:
-    """Full per-step trajectory of draw ``i`` from the engine (record mode)."""
+    """Full per-step trajectory of draw ``i`` from the engine (record mode, alone)."""
+    return replay_run(study, table, i, seed)[1]
+
+
+def replay_run(study: Study, table: pd.DataFrame, i: int, seed: int, batch_size: int = 1,
+               batch_index: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Rerun draw ``i``: ``(its record row, its per-step trajectory)``.
+
+    The draw runs at ``batch_index`` of a batch of ``batch_size`` copies of itself: with
+    the size and position it had in its campaign chunk (the ``batch_size``,
+    ``batch_index`` columns) the engine runs the same compiled arithmetic on it, so
+    the row is reproduced exactly (an ``every_step`` draw's result does not depend on
+    its batch-mates, tests/test_engine.py). ``batch_size=1`` is faster and agrees to
+    about 1e-5 rad (docs/engine.md).
+    """
     cfg = assemble.engine_config(study, resolve=study.lmi.resolve,
                                  theta_tol=study.lmi.theta_tol, record=True)
-    _, batch = draw_inputs(study, table, [i], seed)
-    out = engine.run_jit(cfg, assemble.controls(study), batch)
-    rec = _host(out.trajectory)
+    _, batch = draw_inputs(study, table, [i] * batch_size, seed)
+    out = _host(engine.run_jit(cfg, assemble.controls(study), batch))
+    j = batch_index
+    one = jax_slice(out, j)
+    row = records.outcome_rows(one, study, np.asarray([i]))
+    rec = {k: v[:, j:j + 1] for k, v in out.trajectory.items()}
     from .units import RAD
     df = pd.DataFrame({"t_s": rec["t_s"][:, 0]})
+    cmd = draw_inputs(study, table, [i], seed)[1].command[0]
     for j, nm in enumerate(("alpha", "beta", "phi")):
         df[f"{nm}_deg"] = rec["angles"][:, 0, j] * RAD
+        df[f"{nm}_cmd_deg"] = float(cmd[j]) * RAD
     for j, nm in enumerate(("wx", "wy", "wz")):
         df[f"{nm}_deg_s"] = rec["rates"][:, 0, j] * RAD
     for j, nm in enumerate(("da", "de", "dr")):
@@ -256,7 +275,17 @@ def trajectory(study: Study, table: pd.DataFrame, i: int, seed: int) -> pd.DataF
     for c, ch in enumerate(study.channels):
         for p, name in enumerate(("f1", "f2", "g", "m1", "m2", "delta")):
             df[f"{ch}_{name}_hat"] = rec["theta"][:, 0, c, p]
+        for p, name in enumerate(("f1", "f2", "g")):
+            df[f"{ch}_{name}_true"] = rec["truth"][:, 0, c, p]
         df[f"{ch}_uc_deg"] = rec["uc"][:, 0, c] * RAD
         df[f"{ch}_certified"] = rec["certified"][:, 0, c]
         df[f"{ch}_solved"] = rec["solved"][:, 0, c]
-    return df
+    return row, df
+
+
+def jax_slice(out: engine.Outcome, j: int) -> engine.Outcome:
+    """Element ``j`` of a host-side batch outcome, as a batch of one (no trajectory)."""
+    import jax
+    sl = lambda t: jax.tree_util.tree_map(lambda v: v[j:j + 1], t)  # noqa: E731
+    return engine.Outcome(acc=sl(out.acc), theta=out.theta[j:j + 1], truth=out.truth[j:j + 1],
+                          status=out.status[j:j + 1], trajectory=None)

@@ -65,6 +65,24 @@ def _cmd_campaign(args) -> int:
     return 0
 
 
+def _cmd_replay(args) -> int:
+    from .replay import replay
+    r = replay(args.dir, args.draw, args.out, alone=args.alone)
+    verdict = ("reproduced" if r["reproduced"] else "NOT reproduced") if not args.alone \
+        else "run alone (agreement about 1e-5 rad, not compared to a tolerance)"
+    print(f"draw {r['draw']}: status {r['status_replayed']} (stored {r['status_stored']}), "
+          f"largest metric difference {r['max_abs_diff']:.3g} ({r['max_abs_diff_column']}): "
+          f"{verdict}; written to {r['out']}", file=sys.stderr)
+    return 0 if (r["reproduced"] or args.alone) else 1
+
+
+def _cmd_report(args) -> int:
+    from .report import write_report
+    paths = write_report(args.dir, args.out)
+    print("report: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
+    return 0
+
+
 def _cmd_keys(args) -> int:
     from .study import describe
     print(describe())
@@ -91,6 +109,17 @@ def main(argv=None) -> int:
                    "full trajectories are written")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(fn=_cmd_campaign)
+    rp = sub.add_parser("replay", help="rerun one draw of a campaign from its folder")
+    rp.add_argument("dir", help="campaign folder (from hmc-jax campaign)")
+    rp.add_argument("--draw", type=int, required=True, help="draw index")
+    rp.add_argument("--out", default=None, help="output folder (default DIR/replay/draw-I)")
+    rp.add_argument("--alone", action="store_true", help="run as a batch of one (faster; "
+                    "agrees to about 1e-5 rad instead of reproducing the row exactly)")
+    rp.set_defaults(fn=_cmd_replay)
+    rr = sub.add_parser("report", help="HTML + Markdown + JSON robustness report of a campaign")
+    rr.add_argument("dir", help="campaign folder (from hmc-jax campaign)")
+    rr.add_argument("--out", default=None, help="report folder (default DIR/report)")
+    rr.set_defaults(fn=_cmd_report)
     k = sub.add_parser("keys", help="list every study key with its default and meaning")
     k.set_defaults(fn=_cmd_keys)
     args = ap.parse_args(argv)

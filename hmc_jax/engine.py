@@ -410,7 +410,8 @@ def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol
     rec = None
     if cfg.record:
         rec = dict(t_s=t, angles=ang, rates=rate, delta_cmd=delta_cmd, delta=delta,
-                   theta=pre.theta, uc=pre.uc, K=K, certified=cert, solved=solved)
+                   theta=pre.theta, truth=_truth(cfg, draw, c.plant), uc=pre.uc, K=K,
+                   certified=cert, solved=solved)
     return Carry(xp_next, ch_n, acc_n, y_meas_n, y_id_n), rec
 
 

@@ -20,10 +20,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def campaign(tmp_path_factory):
-    out = tmp_path_factory.mktemp("camp") / "tiny"
-    path = run_campaign(TINY, out, progress=False, trajectories=[1])
-    return out, pd.read_parquet(path)
+def campaign(tiny_campaign):
+    return tiny_campaign
 
 
 def test_rows_and_columns(campaign):
@@ -87,10 +85,8 @@ def test_nonempty_foreign_folder_is_refused(tmp_path):
 @pytest.mark.timeout(900)
 def test_killed_campaign_resumes_without_loss_or_duplicates(campaign, tmp_path):
     """Kill the CLI after its first chunk, rerun the same command: every draw exactly
-    once, and the rows equal those of an uninterrupted run with the same chunk size.
-    (Across different chunk sizes rows agree to ~1e-6 relative only: the interior-point
-    loop under vmap runs until the slowest element of the batch converges, so a draw's
-    last iterations depend on its batch-mates. Measured; see the closing note.)"""
+    once, and the rows equal those of an uninterrupted run with the same chunk size
+    (each draw runs at the same batch size and position: the same arithmetic)."""
     _, full = campaign
     out = tmp_path / "killed"
     env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla"),

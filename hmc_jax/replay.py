@@ -1,0 +1,69 @@
+"""``hmc-jax replay DIR --draw I``: rerun one draw of a campaign from its folder alone.
+
+The draw's inputs come from the folder's ``study.toml``, its seed and its index (every
+draw derives from those alone, docs/dispersions.md); it runs at the batch size and
+position it had in its chunk (``batch_size``, ``batch_index`` columns), so the engine
+runs the same compiled arithmetic on it and its row is reproduced exactly (compared to
+1e-9 below). ``--alone`` runs it as a batch of one instead: faster, agreeing to about
+1e-5 rad (docs/engine.md). Writes ``trajectory.parquet``, ``replay.json`` (the stored
+row, the replayed row and their largest difference) and the single-run figures.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import dispersions
+from .analysis import AnalysisError, load_campaign
+from .campaign import replay_run
+
+#: the replayed row must reproduce every numeric metric to this absolute tolerance
+TOLERANCE = 1e-9
+
+
+def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
+           alone: bool = False, figures: bool = True) -> dict:
+    """Rerun draw ``draw`` of the campaign in ``folder``; returns the comparison dict."""
+    folder = Path(folder)
+    df, study, manifest = load_campaign(folder)
+    n = len(df)
+    if not 0 <= int(draw) < n:
+        raise AnalysisError(f"--draw = {draw!r}: the campaign has draws 0 to {n - 1}")
+    stored = df.loc[df["draw"] == int(draw)].iloc[0]
+    seed = int(stored["seed"])
+    table = dispersions.sample(study, range(n), seed=seed, total=n)
+    size, index = 1, 0
+    if not alone and "batch_size" in df.columns:
+        size, index = int(stored["batch_size"]), int(stored["batch_index"])
+    row, traj = replay_run(study, table, int(draw), seed, batch_size=size, batch_index=index)
+    new = row.iloc[0]
+    diffs = {}
+    for c in row.columns:
+        if c in stored.index and pd.api.types.is_numeric_dtype(row[c]) and \
+                not pd.api.types.is_bool_dtype(row[c]):
+            a, b = float(new[c]), float(stored[c])
+            diffs[c] = 0.0 if (np.isnan(a) and np.isnan(b)) else abs(a - b)
+    worst = max(diffs, key=diffs.get)
+    result = {"folder": str(folder), "draw": int(draw), "seed": seed,
+              "batch_size": size, "batch_index": index, "alone": alone,
+              "status_stored": stored["status"], "status_replayed": new["status"],
+              "passed_stored": bool(stored["passed"]), "passed_replayed": bool(new["passed"]),
+              "max_abs_diff": diffs[worst], "max_abs_diff_column": worst,
+              "tolerance": TOLERANCE if not alone else None,
+              "reproduced": bool(diffs[worst] <= TOLERANCE and
+                                 stored["status"] == new["status"]),
+              "replayed_row": {k: (v.item() if hasattr(v, "item") else v)
+                               for k, v in new.items()}}
+    out = Path(out) if out is not None else folder / "replay" / f"draw-{int(draw):06d}"
+    out.mkdir(parents=True, exist_ok=True)
+    traj.to_parquet(out / "trajectory.parquet", index=False)
+    if figures:
+        from .dispersions import draw_study
+        from .plots import write_figures
+        result["figures"] = write_figures(traj, draw_study(study, table.iloc[int(draw)]), out)
+    (out / "replay.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
+    result["out"] = str(out)
+    return result

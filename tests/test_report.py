@@ -1,0 +1,69 @@
+"""Replay and report of a campaign folder (the tiny 6-draw campaign of conftest.py)."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import pandas as pd
+import pytest
+
+from hmc_jax import analysis
+from hmc_jax.cli import main
+
+
+def test_replay_reproduces_the_row(tiny_campaign, tmp_path, capsys):
+    """Draw 3 (second position of its chunk) rerun from the folder alone: every
+    numeric metric of its row to 1e-9, its status, and its figures written."""
+    out, df = tiny_campaign
+    rc = main(["replay", str(out), "--draw", "3", "--out", str(tmp_path / "r3")])
+    assert rc == 0, capsys.readouterr().err
+    r = json.loads((tmp_path / "r3" / "replay.json").read_text())
+    assert r["reproduced"] and r["max_abs_diff"] <= 1e-9
+    assert r["batch_size"] == 2 and r["batch_index"] == 1
+    row = df.loc[df["draw"] == 3].iloc[0]
+    assert r["replayed_row"]["alpha_err_deg"] == pytest.approx(row["alpha_err_deg"], abs=1e-9)
+    traj = pd.read_parquet(tmp_path / "r3" / "trajectory.parquet")
+    assert len(traj) == int(round(1.5 / 0.01))
+    assert r["figures"] and all((tmp_path / "r3" / f).exists() for f in r["figures"])
+
+
+def test_replay_bad_draw_index(tiny_campaign, capsys):
+    out, _ = tiny_campaign
+    assert main(["replay", str(out), "--draw", "6"]) == 2
+    assert "--draw = 6" in capsys.readouterr().err
+
+
+def test_report_files_and_figures(tiny_campaign, tmp_path):
+    out, df = tiny_campaign
+    assert main(["report", str(out), "--out", str(tmp_path / "rep")]) == 0
+    page = (tmp_path / "rep" / "report.html").read_text()
+    summ = json.loads((tmp_path / "rep" / "summary.json").read_text())
+    md = (tmp_path / "rep" / "report.md").read_text()
+    # every figure is embedded (offline) and named in the summary
+    assert page.count("data:image/png;base64,") == len(summ["figures"]) >= 5
+    assert "envelopes" in summ["figures"] and "http" not in page.split("<body>")[1]
+    # the requirement table matches the Parquet rows
+    req = {r["requirement"]: r for r in summ["requirements"]}
+    assert req["all"]["draws"] == 6
+    assert req["all"]["passed"] == int(analysis.requirement_flags(df, analysis.load_campaign(out)[1])["all"].sum())
+    assert "Requirements" in md and summ["verdict"].split(" ")[0] == str(req["all"]["passed"])
+
+
+def test_report_refuses_an_incomplete_campaign(tiny_campaign, tmp_path, capsys):
+    out, _ = tiny_campaign
+    part = tmp_path / "part"
+    shutil.copytree(out, part)
+    (part / "draws.parquet").unlink()
+    sorted((part / "chunks").glob("*.parquet"))[-1].unlink()
+    man = json.loads((part / "manifest.json").read_text())
+    man["status"] = "running"
+    (part / "manifest.json").write_text(json.dumps(man))
+    assert main(["report", str(part)]) == 2
+    err = capsys.readouterr().err
+    assert "incomplete: 4 of 6 draws" in err
+    assert not (part / "report").exists()
+
+
+def test_report_of_a_folder_that_is_no_campaign(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 2
+    assert "not a campaign folder" in capsys.readouterr().err
