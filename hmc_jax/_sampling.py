@@ -12,6 +12,10 @@ depends on (seed, draw index) is the sampler's whole contract (docs/dispersions.
   with ``fast_forward(i)``: a function of (seed, d, i).
 - ``lhs``: row i of ``scipy.stats.qmc.LatinHypercube(d, rng=seed).random(total)``: a
   function of (seed, d, total, i); the design size is part of the campaign's identity.
+- ``saltelli``: row i of SALib's Saltelli design for first-order and total Sobol'
+  indices, ``SALib.sample.sobol.sample(unit cube, N, calc_second_order=False,
+  scramble=True, seed=seed)`` with ``N = total/(d + 2)`` (blocks of d + 2 rows: A, the
+  d matrices AB_j, B); a function of (seed, d, total, i).
 
 Everything here runs on the host, before the jitted closed loop.
 """
@@ -93,6 +97,28 @@ def lhs_points(seed: int, draws: np.ndarray, d: int, total: int) -> np.ndarray:
     return _lhs_design(seed, d, total)[np.asarray(draws)]
 
 
+def saltelli_base(d: int, total: int) -> int:
+    """``N`` of a Saltelli design of ``total`` rows in ``d`` dimensions, or ValueError."""
+    if d < 1 or total % (d + 2):
+        raise ValueError(f"campaign.draws = {total!r}: the 'saltelli' sampler needs a "
+                         f"multiple of d + 2 = {d + 2} (d = {d} dispersed parameters), for "
+                         f"instance {(d + 2) * 2 ** max(int(np.log2(max(total, 1) / (d + 2))), 1)}")
+    return total // (d + 2)
+
+
+@functools.lru_cache(maxsize=2)
+def _saltelli_design(seed: int, d: int, total: int) -> np.ndarray:
+    from SALib.sample import sobol as salib_sobol
+    N = saltelli_base(d, total)
+    problem = {"num_vars": d, "names": [f"u{j}" for j in range(d)], "bounds": [[0.0, 1.0]] * d}
+    with warnings.catch_warnings():  # N not a power of 2: SALib warns, the design stays valid
+        warnings.filterwarnings("ignore", message="Convergence properties")
+        design = salib_sobol.sample(problem, N, calc_second_order=False, scramble=True,
+                                    seed=seed)
+    design.setflags(write=False)
+    return design
+
+
 def unit_points(sampler: str, seed: int, draws: np.ndarray, names: tuple[str, ...],
                 total: int) -> np.ndarray:
     """(B, len(names)) unit-cube points of draws ``draws``, clipped to [TINY, 1 − TINY]."""
@@ -102,8 +128,11 @@ def unit_points(sampler: str, seed: int, draws: np.ndarray, names: tuple[str, ..
         u = sobol_points(seed, draws, len(names))
     elif sampler == "lhs":
         u = lhs_points(seed, draws, len(names), total)
+    elif sampler == "saltelli":
+        u = (_saltelli_design(seed, len(names), total)[np.asarray(draws)] if len(draws)
+             else np.zeros((0, len(names))))
     else:
-        raise ValueError(f"sampler {sampler!r}: must be 'mc', 'lhs' or 'sobol'")
+        raise ValueError(f"sampler {sampler!r}: must be 'mc', 'lhs', 'sobol' or 'saltelli'")
     return np.clip(u, TINY, 1.0 - TINY)
 
 

@@ -293,6 +293,29 @@ def sensitivity(df: pd.DataFrame, params, outputs) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
+def sobol_indices(df: pd.DataFrame, params, outputs, seed: int | None = None) -> pd.DataFrame:
+    """First-order and total Sobol' indices (SALib, with bootstrap 95 % intervals) of a
+    Saltelli campaign: rows in draw order, ``params`` in the design's column order.
+    Outputs with non-finite values are left out (their row says why)."""
+    from SALib.analyze import sobol as salib
+    d = len(params)
+    problem = {"num_vars": d, "names": list(params), "bounds": [[0.0, 1.0]] * d}
+    df = df.sort_values("draw")
+    out = []
+    for o in outputs:
+        y = df[o].to_numpy(float)
+        if not np.all(np.isfinite(y)) or np.ptp(y) == 0:
+            out.append({"output": o, "parameter": None, "note": "non-finite or constant output"})
+            continue
+        r = salib.analyze(problem, y, calc_second_order=False, print_to_console=False,
+                          seed=seed)
+        for j, p in enumerate(params):
+            out.append({"output": o, "parameter": p, "S1": float(r["S1"][j]),
+                        "S1_conf": float(r["S1_conf"][j]), "ST": float(r["ST"][j]),
+                        "ST_conf": float(r["ST_conf"][j])})
+    return pd.DataFrame(out)
+
+
 def worst_draws(df: pd.DataFrame, study: Study, folder: str | Path, k: int = 3) -> pd.DataFrame:
     """The k worst draws of each requirement's metric, with the command replaying each."""
     out = []
@@ -329,8 +352,16 @@ def summary(folder: str | Path) -> dict:
         "dispersed": params,
         "sensitivity": sens.to_dict("records"),
         "top_sensitivities": top_sensitivities(sens, 3),
+        "sobol": (sobol_indices(df.assign(failure=fail), _design_order(st, params),
+                                metrics + ["failure"], seed=0).to_dict("records")
+                  if manifest.get("identity", {}).get("sampler") == "saltelli" else None),
         "worst_draws": worst_draws(df, st, folder).to_dict("records"),
     }
+
+
+def _design_order(study: Study, params) -> list[str]:
+    """Dispersed names in the sampler's column order (non-fixed, study order)."""
+    return [n for n, d in study.dispersions.items() if d.dist != "fixed"]
 
 
 def top_sensitivities(sens: pd.DataFrame, k: int = 3) -> list[dict]:

@@ -143,6 +143,13 @@ def run_campaign(study_path: str | Path, out: str | Path, *, draws: int | None =
         raise CampaignError(f"--chunk = {m!r}: must be between 1 and --draws = {n}")
     if sd < 0:
         raise CampaignError(f"--seed = {sd!r}: must be >= 0")
+    if camp.sampler == "saltelli":
+        from ._sampling import saltelli_base
+        d = sum(1 for disp in study.dispersions.values() if disp.dist != "fixed")
+        try:
+            saltelli_base(d, n)
+        except ValueError as exc:
+            raise CampaignError(str(exc).replace("campaign.draws", "--draws")) from None
     bad = [i for i in trajectories if not 0 <= i < n]
     if bad:
         raise CampaignError(f"--trajectories {bad!r}: draw indices must lie in [0, {n})")

@@ -1,4 +1,4 @@
-"""Command line: ``hmc-jax run STUDY.toml [STUDY.toml ...] --out DIR``.
+"""Command line: ``hmc-jax run | campaign | report | replay | compare | keys``.
 
 Exit codes: 0 success, 2 bad input (the message names the key and what is allowed;
 nothing is written), 1 anything else.
@@ -6,6 +6,7 @@ nothing is written), 1 anything else.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -83,6 +84,18 @@ def _cmd_report(args) -> int:
     return 0
 
 
+def _cmd_compare(args) -> int:
+    from .compare import write_compare
+    paths = write_compare(args.dir_a, args.dir_b, args.out)
+    res = json.loads(paths["json"].read_text())
+    for r in res["requirements"]:
+        flag = "significant" if r["significant"] else "not significant"
+        print(f"  {r['requirement']:16s} A {r['pass_rate_a']:.3f}  B {r['pass_rate_b']:.3f}  "
+              f"B-A {r['difference']:+.3f}  p = {r['p_value']:.3g} ({flag})", file=sys.stderr)
+    print("compare: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
+    return 0
+
+
 def _cmd_keys(args) -> int:
     from .study import describe
     print(describe())
@@ -120,6 +133,11 @@ def main(argv=None) -> int:
     rr.add_argument("dir", help="campaign folder (from hmc-jax campaign)")
     rr.add_argument("--out", default=None, help="report folder (default DIR/report)")
     rr.set_defaults(fn=_cmd_report)
+    cp = sub.add_parser("compare", help="two campaigns' statistics side by side, with tests")
+    cp.add_argument("dir_a", help="campaign folder A")
+    cp.add_argument("dir_b", help="campaign folder B")
+    cp.add_argument("--out", default=None, help="output folder (default DIR_B/compare)")
+    cp.set_defaults(fn=_cmd_compare)
     k = sub.add_parser("keys", help="list every study key with its default and meaning")
     k.set_defaults(fn=_cmd_keys)
     args = ap.parse_args(argv)

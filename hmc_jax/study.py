@@ -220,9 +220,10 @@ MAX_DRAWS = 2 ** 30
 class CampaignSection:
     """How the draws of a Monte Carlo campaign are made (``hmc_jax.dispersions``)."""
 
-    sampler: str = spec("mc", choices=("mc", "lhs", "sobol"),
+    sampler: str = spec("mc", choices=("mc", "lhs", "sobol", "saltelli"),
                         doc="'mc': independent uniforms per draw; 'lhs': Latin hypercube of "
-                            "`draws` points; 'sobol': scrambled Sobol' sequence")
+                            "`draws` points; 'sobol': scrambled Sobol' sequence; 'saltelli': "
+                            "SALib's Saltelli design for Sobol' indices, draws = N(d+2)")
     seed: int = spec(0, lo=0, hi=2 ** 32 - 1, doc="campaign seed: with the draw index (and, "
                                                   "for lhs, draws) it fixes every draw")
     draws: int = spec(1000, lo=1, hi=MAX_DRAWS, doc="number of draws (the CLI may override)")

@@ -126,3 +126,63 @@ def test_bad_folders_and_tables(tmp_path):
         analysis.check_table(_table().drop(columns=["passed"]))
     with pytest.raises(analysis.AnalysisError, match="rows, the manifest says"):
         analysis.check_table(_table(), 41)
+
+
+def test_saltelli_design_and_sobol_indices_reproduce_ishigami():
+    """The 'saltelli' sampler's unit points and analysis.sobol_indices on the Ishigami
+    function (a = 7, b = 0.1; Ishigami & Homma 1990; analytic indices from Sobol' &
+    Levitan 1999: S1 = 0.3139, 0.4424, 0; ST = 0.5576, 0.4424, 0.2437)."""
+    from hmc_jax import _sampling
+    d, N = 3, 4096
+    u = _sampling.unit_points("saltelli", 3, np.arange(N * (d + 2)), ("a", "b", "c"),
+                              N * (d + 2))
+    x = -np.pi + 2 * np.pi * u
+    y = np.sin(x[:, 0]) + 7 * np.sin(x[:, 1]) ** 2 + 0.1 * x[:, 2] ** 4 * np.sin(x[:, 0])
+    df = pd.DataFrame({"draw": np.arange(len(y)), "x1": x[:, 0], "x2": x[:, 1],
+                       "x3": x[:, 2], "y": y})
+    si = analysis.sobol_indices(df.sample(frac=1.0, random_state=0), ["x1", "x2", "x3"],
+                                ["y"], seed=0).set_index("parameter")
+    np.testing.assert_allclose(si["S1"], [0.3139, 0.4424, 0.0], atol=0.03)
+    np.testing.assert_allclose(si["ST"], [0.5576, 0.4424, 0.2437], atol=0.03)
+    with pytest.raises(ValueError, match="multiple of d . 2 = 5"):
+        _sampling.saltelli_base(3, 1001)
+
+
+def _folder(tmp_path, name, df, n):
+    d = tmp_path / name
+    d.mkdir()
+    (d / "study.toml").write_text(TINY.read_text())
+    (d / "manifest.json").write_text(json.dumps({"identity": {"draws": n, "sampler": "mc"},
+                                                 "status": "complete"}))
+    df.to_parquet(d / "draws.parquet")
+    return d
+
+
+def test_compare_finds_a_planted_difference_and_only_it(tmp_path, capsys):
+    """B = A with 40 of 200 draws pushed past the α tracking bound: paired McNemar
+    finds it (p = 2·0.5⁴⁰), the untouched requirements show no difference."""
+    from hmc_jax.cli import main
+    from hmc_jax.compare import compare
+    a = _table(200, seed=3)
+    b = a.copy()
+    b.loc[100:139, "alpha_err_deg"] = 0.9
+    da, db = _folder(tmp_path, "a", a, 200), _folder(tmp_path, "b", b, 200)
+    res = compare(da, db)
+    assert res["paired"]
+    req = {r["requirement"]: r for r in res["requirements"]}
+    assert req["alpha_tracking"]["significant"] and req["all"]["significant"]
+    assert req["alpha_tracking"]["p_value"] == pytest.approx(2 * 0.5 ** 40, rel=1e-9)
+    assert req["alpha_tracking"]["difference"] == pytest.approx(-40 / 200)
+    assert not req["phi_tracking"]["significant"] and req["phi_tracking"]["p_value"] == 1.0
+    met = {m["metric"]: m for m in res["metrics"]}
+    assert met["alpha_err_deg"]["significant"] and not met["max_abs_de_deg"]["significant"]
+    # unpaired: another draw set (values differ) -> Fisher's exact test
+    c = b.copy()
+    c["kye"] = c["kye"] + 0.01
+    res2 = compare(da, _folder(tmp_path, "c", c, 200))
+    assert not res2["paired"] and res2["requirements"][0]["test"] == "Fisher exact"
+    ref = stats.fisher_exact([[194, 6], [154, 46]]).pvalue
+    assert {r["requirement"]: r for r in res2["requirements"]}["alpha_tracking"]["p_value"] == \
+        pytest.approx(ref)
+    assert main(["compare", str(da), str(db), "--out", str(tmp_path / "cmp")]) == 0
+    assert (tmp_path / "cmp" / "compare.md").exists()

@@ -1,0 +1,103 @@
+"""``hmc-jax compare DIR_A DIR_B``: two campaigns' statistics side by side.
+
+Paired when both ran the same draws (same draw indices and the same values of every
+dispersed parameter: an ablation pair, or ``cached`` against ``every_step`` on one
+study): pass rates by McNemar's exact test (``scipy.stats.binomtest`` on the discordant
+draws), metrics by the Wilcoxon signed-rank test. Otherwise independent samples: Fisher's
+exact test and the Mann-Whitney U test. Differences are B − A; "significant" means
+p < 0.05 (two-sided), per line, without a multiplicity correction (the number of lines is
+printed beside it).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from . import analysis
+
+ALPHA = 0.05
+
+
+def _paired(a: pd.DataFrame, b: pd.DataFrame, params_a, params_b) -> bool:
+    if len(a) != len(b) or set(params_a) != set(params_b):
+        return False
+    a, b = a.sort_values("draw"), b.sort_values("draw")
+    if not np.array_equal(a["draw"].to_numpy(), b["draw"].to_numpy()):
+        return False
+    return all(np.allclose(a[p].to_numpy(float), b[p].to_numpy(float), rtol=0, atol=0)
+               for p in params_a)
+
+
+def compare(dir_a: str | Path, dir_b: str | Path) -> dict:
+    """The comparison, JSON-ready (``requirements`` and ``metrics`` lists)."""
+    da, sa, ma = analysis.load_campaign(dir_a)
+    db, sb, mb = analysis.load_campaign(dir_b)
+    pa, pb = analysis.dispersed_columns(da), analysis.dispersed_columns(db)
+    paired = _paired(da, db, pa, pb)
+    da, db = da.sort_values("draw", ignore_index=True), db.sort_values("draw", ignore_index=True)
+    fa, fb = analysis.requirement_flags(da, sa), analysis.requirement_flags(db, sb)
+    reqs = []
+    for name in [c for c in fa.columns if c in fb.columns]:
+        x, y = fa[name].to_numpy(), fb[name].to_numpy()
+        ka, kb = int(x.sum()), int(y.sum())
+        if paired:
+            b01, b10 = int(np.sum(~x & y)), int(np.sum(x & ~y))
+            p = 1.0 if b01 + b10 == 0 else float(stats.binomtest(b01, b01 + b10, 0.5).pvalue)
+            test = f"McNemar exact ({b10} A-only, {b01} B-only passes)"
+        else:
+            table = [[ka, len(x) - ka], [kb, len(y) - kb]]
+            p = float(stats.fisher_exact(table).pvalue)
+            test = "Fisher exact"
+        lo_a, hi_a = analysis.clopper_pearson(ka, len(x))
+        lo_b, hi_b = analysis.clopper_pearson(kb, len(y))
+        reqs.append({"requirement": name, "pass_rate_a": ka / len(x), "ci_a": [lo_a, hi_a],
+                     "pass_rate_b": kb / len(y), "ci_b": [lo_b, hi_b],
+                     "difference": kb / len(y) - ka / len(x), "test": test, "p_value": p,
+                     "significant": bool(p < ALPHA)})
+    mets = []
+    cols = [c for c in analysis.metric_columns(da, sa) if c in db.columns] + \
+        [c for c in ("lmi_resolves", "lmi_fallback_steps", "lmi_uncertified_steps")]
+    for c in cols:
+        x, y = da[c].to_numpy(float), db[c].to_numpy(float)
+        if paired:
+            ok = np.isfinite(x) & np.isfinite(y)
+            d = y[ok] - x[ok]
+            p = 1.0 if not np.any(d != 0) else float(stats.wilcoxon(x[ok], y[ok]).pvalue)
+            test = "Wilcoxon signed-rank"
+            xm, ym = x[ok], y[ok]
+        else:
+            xm, ym = x[np.isfinite(x)], y[np.isfinite(y)]
+            p = float(stats.mannwhitneyu(xm, ym).pvalue) if len(xm) and len(ym) else float("nan")
+            test = "Mann-Whitney U"
+        mets.append({"metric": c, "median_a": float(np.median(xm)) if len(xm) else None,
+                     "median_b": float(np.median(ym)) if len(ym) else None,
+                     "p90_a": float(np.percentile(xm, 90)) if len(xm) else None,
+                     "p90_b": float(np.percentile(ym, 90)) if len(ym) else None,
+                     "test": test, "p_value": p, "significant": bool(p < ALPHA)})
+    return {"a": str(dir_a), "b": str(dir_b), "study_a": sa.study.name, "study_b": sb.study.name,
+            "paired": paired, "draws_a": len(da), "draws_b": len(db), "alpha": ALPHA,
+            "lines_tested": len(reqs) + len(mets), "requirements": reqs, "metrics": mets}
+
+
+def write_compare(dir_a, dir_b, out: str | Path | None = None) -> dict[str, Path]:
+    """Write ``compare.json`` and ``compare.md`` (default folder: DIR_B/compare)."""
+    res = compare(dir_a, dir_b)
+    out = Path(out) if out is not None else Path(dir_b) / "compare"
+    out.mkdir(parents=True, exist_ok=True)
+    req = pd.DataFrame(res["requirements"])
+    met = pd.DataFrame(res["metrics"])
+    from .report import _md_table
+    md = [f"# {res['study_a']} (A) against {res['study_b']} (B)", "",
+          f"{'Paired (the same draws)' if res['paired'] else 'Independent samples'}; "
+          f"differences B − A; significant: p < {ALPHA} two-sided, "
+          f"{res['lines_tested']} lines, no multiplicity correction.", "",
+          "## Requirements", "", _md_table(req.drop(columns=["ci_a", "ci_b"])), "",
+          "## Metrics", "", _md_table(met), ""]
+    paths = {"json": out / "compare.json", "md": out / "compare.md"}
+    paths["json"].write_text(json.dumps(res, indent=2) + "\n")
+    paths["md"].write_text("\n".join(md))
+    return paths
