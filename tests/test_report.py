@@ -67,3 +67,25 @@ def test_report_refuses_an_incomplete_campaign(tiny_campaign, tmp_path, capsys):
 def test_report_of_a_folder_that_is_no_campaign(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 2
     assert "not a campaign folder" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(900)
+def test_explore_notebook_runs_top_to_bottom(tiny_campaign, tmp_path, monkeypatch):
+    """notebooks/explore_dispersions.ipynb on the tiny campaign (outputs are stripped
+    in the repository; executed here in a fresh kernel)."""
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    from pathlib import Path
+    out, _ = tiny_campaign
+    root = Path(__file__).resolve().parents[1]
+    nb = nbformat.read(root / "notebooks" / "explore_dispersions.ipynb", as_version=4)
+    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")
+    camp = tmp_path / "camp"
+    shutil.copytree(out, camp)
+    monkeypatch.setenv("HMC_CAMPAIGN", str(camp))
+    monkeypatch.setenv("PYTHONPATH", str(root))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
+                            resources={"metadata": {"path": str(tmp_path)}}).execute()
+    text = "".join(o.get("text", "") for c in nb.cells for o in c.get("outputs", []))
+    assert "reproduced=True" in text
