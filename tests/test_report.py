@@ -89,3 +89,31 @@ def test_explore_notebook_runs_top_to_bottom(tiny_campaign, tmp_path, monkeypatc
                             resources={"metadata": {"path": str(tmp_path)}}).execute()
     text = "".join(o.get("text", "") for c in nb.cells for o in c.get("outputs", []))
     assert "reproduced=True" in text
+
+
+def test_report_renders_in_headless_chromium(tiny_campaign, tmp_path):
+    """report.html opened by Chromium (headless, offline): every embedded figure
+    decodes to a non-empty image and every section table is in the rendered DOM."""
+    import subprocess
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("no chromium on PATH (.ci/run installs Debian's chromium package)")
+    out, _ = tiny_campaign
+    assert main(["report", str(out), "--out", str(tmp_path / "rep")]) == 0
+    page = (tmp_path / "rep" / "report.html").read_text()
+    probe = ("<script>window.addEventListener('load',()=>{const im=[...document.images];"
+             "const ok=im.filter(i=>i.complete&&i.naturalWidth>0).length;"
+             "document.title='figures '+ok+'/'+im.length+' tables '+"
+             "document.querySelectorAll('table').length;});</script>")
+    (tmp_path / "probe.html").write_text(page.replace("</body>", probe + "</body>"))
+    res = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu",
+                          "--virtual-time-budget=10000", "--dump-dom",
+                          (tmp_path / "probe.html").as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    n = page.count("data:image/png;base64,")
+    import re
+    m = re.search(r"<title>figures (\d+)/(\d+) tables (\d+)</title>", res.stdout)
+    assert m, res.stdout[:500]
+    assert int(m.group(1)) == int(m.group(2)) == n >= 5
+    assert int(m.group(3)) >= 5
