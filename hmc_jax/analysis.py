@@ -177,15 +177,19 @@ def requirement_table(df: pd.DataFrame, study: Study,
         v = df[r.column] if r.column in df.columns else pd.Series(np.nan, index=df.index)
         met = ok & (v <= r.bound)
         every &= met
-        rows.append((r.name, r.text, met))
-    rows.append(("all", "every requirement above, status ok", every))
+        worst = float(np.nanmax(v.to_numpy(float))) if np.isfinite(v.to_numpy(float)).any() \
+            else float("nan")
+        rows.append((r.name, r.text, met, worst, worst / r.bound))
+    rows.append(("all", "every requirement above, status ok", every, float("nan"),
+                 float("nan")))
     out = []
-    for name, text, met in rows:
+    for name, text, met, worst, ratio in rows:
         k = int(met.sum())
         lo, hi = clopper_pearson(k, n, confidence)
         out.append({"requirement": name, "definition": text, "draws": n, "passed": k,
                     "pass_rate": k / n, "ci_low": lo, "ci_high": hi,
-                    "failure_upper_bound": failure_upper_bound(n - k, n, confidence)})
+                    "failure_upper_bound": failure_upper_bound(n - k, n, confidence),
+                    "worst_value": worst, "worst_over_bound": ratio})
     return pd.DataFrame(out)
 
 

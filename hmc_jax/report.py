@@ -160,9 +160,10 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     params = summ["dispersed"]
     top = summ["top_sensitivities"]
 
-    # the worst requirement: lowest pass rate (ties: first)
+    # the weakest requirement: lowest pass rate, then the worst value closest to its bound
     per = req[req["requirement"] != "all"]
-    worst_req = per.sort_values("pass_rate").iloc[0]["requirement"] if len(per) else None
+    worst_req = (per.sort_values(["pass_rate", "worst_over_bound"], ascending=[True, False])
+                 .iloc[0]["requirement"] if len(per) else None)
     reqs = {r.name: r for r in analysis.requirements(study)}
     figs: dict[str, str | None] = {}
     figs.update(fig_distributions(df, study))
@@ -184,13 +185,16 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
                f"[{all_row['ci_low']:.3f}, {all_row['ci_high']:.3f}]; failure probability "
                f"≤ {all_row['failure_upper_bound']:.3g} (one-sided 95 %).")
     if worst_req is not None:
-        verdict += f" Weakest requirement: {worst_req} ({reqs[worst_req].text})."
+        w = per.set_index("requirement").loc[worst_req]
+        verdict += (f" Weakest requirement: {worst_req} ({reqs[worst_req].text}): pass rate "
+                    f"{w['pass_rate']:.3f}, worst draw {w['worst_value']:.4g} = "
+                    f"{100 * w['worst_over_bound']:.0f} % of the bound.")
     if top:
         verdict += " Strongest sensitivities (PRCC): " + "; ".join(
             f"{t['parameter']} → {t['output']} {t['prcc']:+.2f}" for t in top) + "."
 
     req_show = req[["requirement", "definition", "passed", "draws", "pass_rate", "ci_low",
-                    "ci_high", "failure_upper_bound"]]
+                    "ci_high", "failure_upper_bound", "worst_value", "worst_over_bound"]]
     pct = pd.DataFrame(summ["percentiles"])
     health = pd.DataFrame(summ["lmi_health"])
     ident = pd.DataFrame(summ["identification"])
