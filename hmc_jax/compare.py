@@ -78,9 +78,30 @@ def compare(dir_a: str | Path, dir_b: str | Path) -> dict:
                      "p90_a": float(np.percentile(xm, 90)) if len(xm) else None,
                      "p90_b": float(np.percentile(ym, 90)) if len(ym) else None,
                      "test": test, "p_value": p, "significant": bool(p < ALPHA)})
+    # identification accuracy side by side: |θ̂ − θ| of (f1, f2, g) per channel
+    ident = []
+    for ch in [c for c in sa.channels if c in sb.channels]:
+        for p in ("f1", "f2", "g"):
+            h, t = f"{ch}_{p}_hat", f"{ch}_{p}_true"
+            if not all(c in d.columns for d in (da, db) for c in (h, t)):
+                continue
+            ea, eb = (np.abs(d[h] - d[t]).to_numpy(float) for d in (da, db))
+            ok = np.isfinite(ea) & np.isfinite(eb)
+            if paired and np.any(ea[ok] != eb[ok]):
+                pv, test = float(stats.wilcoxon(ea[ok], eb[ok]).pvalue), "Wilcoxon signed-rank"
+            elif paired:
+                pv, test = 1.0, "Wilcoxon signed-rank"
+            else:
+                pv, test = float(stats.mannwhitneyu(ea[np.isfinite(ea)], eb[np.isfinite(eb)]).pvalue), \
+                    "Mann-Whitney U"
+            ident.append({"channel": ch, "parameter": p,
+                          "abs_error_median_a": float(np.nanmedian(ea)),
+                          "abs_error_median_b": float(np.nanmedian(eb)), "test": test,
+                          "p_value": pv, "significant": bool(pv < ALPHA)})
     return {"a": str(dir_a), "b": str(dir_b), "study_a": sa.study.name, "study_b": sb.study.name,
             "paired": paired, "draws_a": len(da), "draws_b": len(db), "alpha": ALPHA,
-            "lines_tested": len(reqs) + len(mets), "requirements": reqs, "metrics": mets}
+            "lines_tested": len(reqs) + len(mets) + len(ident), "requirements": reqs,
+            "metrics": mets, "identification": ident}
 
 
 def write_compare(dir_a, dir_b, out: str | Path | None = None) -> dict[str, Path]:
@@ -96,7 +117,10 @@ def write_compare(dir_a, dir_b, out: str | Path | None = None) -> dict[str, Path
           f"differences B − A; significant: p < {ALPHA} two-sided, "
           f"{res['lines_tested']} lines, no multiplicity correction.", "",
           "## Requirements", "", _md_table(req.drop(columns=["ci_a", "ci_b"])), "",
-          "## Metrics", "", _md_table(met), ""]
+          "## Metrics", "", _md_table(met), "",
+          "## Identification: |estimate − true| at the end of the run", "",
+          _md_table(pd.DataFrame(res["identification"])) if res["identification"] else "(none)",
+          ""]
     paths = {"json": out / "compare.json", "md": out / "compare.md"}
     paths["json"].write_text(json.dumps(res, indent=2) + "\n")
     paths["md"].write_text("\n".join(md))

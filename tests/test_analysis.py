@@ -186,3 +186,27 @@ def test_compare_finds_a_planted_difference_and_only_it(tmp_path, capsys):
         pytest.approx(ref)
     assert main(["compare", str(da), str(db), "--out", str(tmp_path / "cmp")]) == 0
     assert (tmp_path / "cmp" / "compare.md").exists()
+
+
+def test_summary_of_a_saltelli_campaign_has_sobol_indices(tmp_path):
+    """summary() on a 'saltelli' folder: the table's rows are the design's, the output
+    is additive in the ranks of kye (S1 = ST = 1 analytically) and ignores kyy, kxx."""
+    from hmc_jax import _sampling
+    st = load(TINY)
+    names = tuple(n for n, d in st.dispersions.items() if d.dist != "fixed")
+    N, d = 512, len(names)
+    u = _sampling.unit_points("saltelli", 0, np.arange(N * (d + 2)), names, N * (d + 2))
+    df = _table(N * (d + 2))
+    for j, n in enumerate(names):
+        df[n] = u[:, j]
+    df["alpha_err_deg"] = 0.1 + 0.2 * df["kye"]
+    df["status"] = "ok"
+    folder = _folder(tmp_path, "salt", df, len(df))
+    man = json.loads((folder / "manifest.json").read_text())
+    man["identity"]["sampler"] = "saltelli"
+    (folder / "manifest.json").write_text(json.dumps(man))
+    summ = analysis.summary(folder)
+    si = {(r["output"], r["parameter"]): r for r in summ["sobol"] if r.get("parameter")}
+    assert si[("alpha_err_deg", "kye")]["S1"] == pytest.approx(1.0, abs=0.05)
+    assert si[("alpha_err_deg", "kye")]["ST"] == pytest.approx(1.0, abs=0.05)
+    assert abs(si[("alpha_err_deg", "kyy")]["ST"]) < 0.02
