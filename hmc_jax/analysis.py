@@ -121,7 +121,7 @@ def check_table(df: pd.DataFrame, n: int | None = None) -> None:
         raise AnalysisError(f"draws table: {len(df)} rows, the manifest says {n} draws")
 
 
-def dispersed_columns(df: pd.DataFrame, manifest: dict | None = None) -> list[str]:
+def dispersed_columns(df: pd.DataFrame) -> list[str]:
     """Names of the dispersed parameters (the columns between ``seed`` and ``status``)."""
     cols = list(df.columns)
     i, j = cols.index("seed"), cols.index("status")
@@ -167,42 +167,42 @@ def tolerance_bound(values, p: float, confidence: float = CONFIDENCE):
 
 
 # ----------------------------------------------------------------------------- tables
+def requirement_flags(df: pd.DataFrame, study: Study) -> pd.DataFrame:
+    """Boolean table: one column per requirement (and ``all``), one row per draw."""
+    ok = df["status"] == "ok"
+    flags = {r.name: ok & (_metric(df, r) <= r.bound) for r in requirements(study)}
+    f = pd.DataFrame(flags)
+    f["all"] = f.all(axis=1)
+    return f
+
+
+def _metric(df: pd.DataFrame, r: Requirement) -> pd.Series:
+    return df[r.column] if r.column in df.columns else pd.Series(np.nan, index=df.index)
+
+
 def requirement_table(df: pd.DataFrame, study: Study,
                       confidence: float = CONFIDENCE) -> pd.DataFrame:
-    """Per requirement and for all together: passes, rate, interval, failure bound."""
-    ok = df["status"] == "ok"
+    """Per requirement and for all together: passes, rate, interval, failure bound, and
+    the worst draw's value with its share of the bound."""
+    flags = requirement_flags(df, study)
+    defs = {r.name: r for r in requirements(study)}
     n = len(df)
-    rows, every = [], ok.copy()
-    for r in requirements(study):
-        v = df[r.column] if r.column in df.columns else pd.Series(np.nan, index=df.index)
-        met = ok & (v <= r.bound)
-        every &= met
-        worst = float(np.nanmax(v.to_numpy(float))) if np.isfinite(v.to_numpy(float)).any() \
-            else float("nan")
-        rows.append((r.name, r.text, met, worst, worst / r.bound))
-    rows.append(("all", "every requirement above, status ok", every, float("nan"),
-                 float("nan")))
     out = []
-    for name, text, met, worst, ratio in rows:
-        k = int(met.sum())
+    for name in flags.columns:
+        k = int(flags[name].sum())
         lo, hi = clopper_pearson(k, n, confidence)
+        if name in defs:
+            v = _metric(df, defs[name]).to_numpy(float)
+            text = defs[name].text
+            worst = float(np.nanmax(v)) if np.isfinite(v).any() else float("nan")
+            ratio = worst / defs[name].bound
+        else:
+            text, worst, ratio = "every requirement above, status ok", float("nan"), float("nan")
         out.append({"requirement": name, "definition": text, "draws": n, "passed": k,
                     "pass_rate": k / n, "ci_low": lo, "ci_high": hi,
                     "failure_upper_bound": failure_upper_bound(n - k, n, confidence),
                     "worst_value": worst, "worst_over_bound": ratio})
     return pd.DataFrame(out)
-
-
-def requirement_flags(df: pd.DataFrame, study: Study) -> pd.DataFrame:
-    """Boolean table: one column per requirement (and ``all``), one row per draw."""
-    ok = df["status"] == "ok"
-    flags = {}
-    for r in requirements(study):
-        v = df[r.column] if r.column in df.columns else pd.Series(np.nan, index=df.index)
-        flags[r.name] = ok & (v <= r.bound)
-    f = pd.DataFrame(flags)
-    f["all"] = f.all(axis=1)
-    return f
 
 
 def metric_columns(df: pd.DataFrame, study: Study) -> list[str]:
@@ -335,11 +335,12 @@ def worst_draws(df: pd.DataFrame, study: Study, folder: str | Path, k: int = 3) 
     return pd.DataFrame(out)
 
 
-def summary(folder: str | Path) -> dict:
-    """Every statistic of a complete campaign folder, JSON-ready."""
-    df, st, manifest = load_campaign(folder)
+def summary(folder: str | Path, loaded=None) -> dict:
+    """Every statistic of a complete campaign folder, JSON-ready. ``loaded``: the
+    ``load_campaign(folder)`` triple, when the caller has it already."""
+    df, st, manifest = loaded if loaded is not None else load_campaign(folder)
     flags = requirement_flags(df, st)
-    params = dispersed_columns(df, manifest)
+    params = dispersed_columns(df)
     metrics = metric_columns(df, st)
     fail = (~flags["all"]).astype(float)
     sens = sensitivity(df.assign(failure=fail), params, metrics + ["failure"]) if params else \
@@ -356,14 +357,14 @@ def summary(folder: str | Path) -> dict:
         "dispersed": params,
         "sensitivity": sens.to_dict("records"),
         "top_sensitivities": top_sensitivities(sens, 3),
-        "sobol": (sobol_indices(df.assign(failure=fail), _design_order(st, params),
+        "sobol": (sobol_indices(df.assign(failure=fail), _design_order(st),
                                 metrics + ["failure"], seed=0).to_dict("records")
                   if manifest.get("identity", {}).get("sampler") == "saltelli" else None),
         "worst_draws": worst_draws(df, st, folder).to_dict("records"),
     }
 
 
-def _design_order(study: Study, params) -> list[str]:
+def _design_order(study: Study) -> list[str]:
     """Dispersed names in the sampler's column order (non-fixed, study order)."""
     return [n for n, d in study.dispersions.items() if d.dist != "fixed"]
 

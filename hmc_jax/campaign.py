@@ -263,14 +263,14 @@ def replay_run(study: Study, table: pd.DataFrame, i: int, seed: int, batch_size:
     cfg = assemble.engine_config(study, resolve=study.lmi.resolve,
                                  theta_tol=study.lmi.theta_tol, record=True)
     _, batch = draw_inputs(study, table, [i] * batch_size, seed)
+    cmd = np.asarray(batch.command[0])
     out = _host(engine.run_jit(cfg, assemble.controls(study), batch))
     j = batch_index
-    one = jax_slice(out, j)
+    one = _element(out, j)
     row = records.outcome_rows(one, study, np.asarray([i]))
     rec = {k: v[:, j:j + 1] for k, v in out.trajectory.items()}
     from .units import RAD
     df = pd.DataFrame({"t_s": rec["t_s"][:, 0]})
-    cmd = draw_inputs(study, table, [i], seed)[1].command[0]
     for j, nm in enumerate(("alpha", "beta", "phi")):
         df[f"{nm}_deg"] = rec["angles"][:, 0, j] * RAD
         df[f"{nm}_cmd_deg"] = float(cmd[j]) * RAD
@@ -290,7 +290,7 @@ def replay_run(study: Study, table: pd.DataFrame, i: int, seed: int, batch_size:
     return row, df
 
 
-def jax_slice(out: engine.Outcome, j: int) -> engine.Outcome:
+def _element(out: engine.Outcome, j: int) -> engine.Outcome:
     """Element ``j`` of a host-side batch outcome, as a batch of one (no trajectory)."""
     import jax
     sl = lambda t: jax.tree_util.tree_map(lambda v: v[j:j + 1], t)  # noqa: E731

@@ -32,6 +32,19 @@ def _paired(a: pd.DataFrame, b: pd.DataFrame, params_a, params_b) -> bool:
                for p in params_a)
 
 
+def _location_test(x, y, paired: bool):
+    """``(x used, y used, test name, p)``: Wilcoxon signed-rank on the pairs finite in
+    both (p = 1 when every difference is 0), else Mann-Whitney U on the finite values."""
+    if paired:
+        ok = np.isfinite(x) & np.isfinite(y)
+        xm, ym = x[ok], y[ok]
+        p = float(stats.wilcoxon(xm, ym).pvalue) if np.any(xm != ym) else 1.0
+        return xm, ym, "Wilcoxon signed-rank", p
+    xm, ym = x[np.isfinite(x)], y[np.isfinite(y)]
+    p = float(stats.mannwhitneyu(xm, ym).pvalue) if len(xm) and len(ym) else float("nan")
+    return xm, ym, "Mann-Whitney U", p
+
+
 def compare(dir_a: str | Path, dir_b: str | Path) -> dict:
     """The comparison, JSON-ready (``requirements`` and ``metrics`` lists)."""
     da, sa, ma = analysis.load_campaign(dir_a)
@@ -62,17 +75,7 @@ def compare(dir_a: str | Path, dir_b: str | Path) -> dict:
     cols = [c for c in analysis.metric_columns(da, sa) if c in db.columns] + \
         [c for c in ("lmi_resolves", "lmi_fallback_steps", "lmi_uncertified_steps")]
     for c in cols:
-        x, y = da[c].to_numpy(float), db[c].to_numpy(float)
-        if paired:
-            ok = np.isfinite(x) & np.isfinite(y)
-            d = y[ok] - x[ok]
-            p = 1.0 if not np.any(d != 0) else float(stats.wilcoxon(x[ok], y[ok]).pvalue)
-            test = "Wilcoxon signed-rank"
-            xm, ym = x[ok], y[ok]
-        else:
-            xm, ym = x[np.isfinite(x)], y[np.isfinite(y)]
-            p = float(stats.mannwhitneyu(xm, ym).pvalue) if len(xm) and len(ym) else float("nan")
-            test = "Mann-Whitney U"
+        xm, ym, test, p = _location_test(da[c].to_numpy(float), db[c].to_numpy(float), paired)
         mets.append({"metric": c, "median_a": float(np.median(xm)) if len(xm) else None,
                      "median_b": float(np.median(ym)) if len(ym) else None,
                      "p90_a": float(np.percentile(xm, 90)) if len(xm) else None,
@@ -81,20 +84,13 @@ def compare(dir_a: str | Path, dir_b: str | Path) -> dict:
     # identification accuracy side by side: |θ̂ − θ| of (f1, f2, g) per channel
     ident = []
     for ch in [c for c in sa.channels if c in sb.channels]:
-        for p in ("f1", "f2", "g"):
-            h, t = f"{ch}_{p}_hat", f"{ch}_{p}_true"
+        for p_ in ("f1", "f2", "g"):
+            h, t = f"{ch}_{p_}_hat", f"{ch}_{p_}_true"
             if not all(c in d.columns for d in (da, db) for c in (h, t)):
                 continue
             ea, eb = (np.abs(d[h] - d[t]).to_numpy(float) for d in (da, db))
-            ok = np.isfinite(ea) & np.isfinite(eb)
-            if paired and np.any(ea[ok] != eb[ok]):
-                pv, test = float(stats.wilcoxon(ea[ok], eb[ok]).pvalue), "Wilcoxon signed-rank"
-            elif paired:
-                pv, test = 1.0, "Wilcoxon signed-rank"
-            else:
-                pv, test = float(stats.mannwhitneyu(ea[np.isfinite(ea)], eb[np.isfinite(eb)]).pvalue), \
-                    "Mann-Whitney U"
-            ident.append({"channel": ch, "parameter": p,
+            _, _, test, pv = _location_test(ea, eb, paired)
+            ident.append({"channel": ch, "parameter": p_,
                           "abs_error_median_a": float(np.nanmedian(ea)),
                           "abs_error_median_b": float(np.nanmedian(eb)), "test": test,
                           "p_value": pv, "significant": bool(pv < ALPHA)})

@@ -2,9 +2,8 @@
 channels in a ``lax.scan`` over time, vmapped over draws.
 
 One compiled program per (study structure, batch size). The scan body is written for
-the whole batch: per-draw work is ``vmap``-ped, and the LMI solve is wrapped in a
-batch-level ``lax.cond`` so that the ``cached`` policy really skips it when no draw of
-the batch needs a re-solve (inside ``vmap`` a ``cond`` would run both branches).
+the whole batch: per-draw work is ``vmap``-ped; the LMI solves are batched over the
+(draw, channel) pairs that need one (below).
 
 Everything here is pure JAX with no host callbacks, no Python loops over data and no
 LAPACK calls (the small factorizations of the LMI solver are plain jnp), so the same
@@ -97,6 +96,16 @@ class Draw(NamedTuple):
     key: jnp.ndarray                   # noise key (raw uint32 key data)
 
 
+class Cached(NamedTuple):
+    """The last certified solution of each channel (C, ...), and the θ̂ it was solved for."""
+
+    theta: jnp.ndarray                # (C, 6)
+    Q: jnp.ndarray                    # (C, 3, 3)
+    Y: jnp.ndarray                    # (C, 1, 3)
+    a: jnp.ndarray                    # (C,)
+    X0: jnp.ndarray                   # (C, 1, 1) Kothare's X₀ (zeros without input bound)
+
+
 class Channels(NamedTuple):
     """Controller state of all channels of one draw, stacked over channels (C, ...)."""
 
@@ -105,13 +114,8 @@ class Channels(NamedTuple):
     y_prev: jnp.ndarray
     theta: jnp.ndarray                # (C, 6)
     K: jnp.ndarray                    # (C, 3) gain in use (last certified)
-    certified_once: jnp.ndarray       # (C,) bool
-    cache_theta: jnp.ndarray          # (C, 6) θ̂ of the cached solution
-    cache_Q: jnp.ndarray              # (C, 3, 3) the cached (certified) solution: Q,
-    cache_Y: jnp.ndarray              # (C, 1, 3) Y,
-    cache_a: jnp.ndarray              # (C,) a,
-    cache_X0: jnp.ndarray             # (C, 1, 1) Kothare's X₀ (zeros without input bound)
-    cache_valid: jnp.ndarray          # (C,) bool
+    certified_once: jnp.ndarray       # (C,) bool: K and ``cache`` hold a certified solution
+    cache: Cached
     warm: lmi_jax.WarmStart           # solver warm start (C, ...)
 
 
@@ -200,9 +204,8 @@ def init(cfg: EngineConfig, ctl: Controls, draw: Draw) -> Carry:
     ch = Channels(
         window=win, e=jnp.zeros(C), y_prev=y_meas[idx], theta=ctl.prior.mean,
         K=jnp.zeros((C, 3)), certified_once=jnp.zeros(C, bool),
-        cache_theta=ctl.prior.mean, cache_Q=jnp.broadcast_to(jnp.eye(3), (C, 3, 3)),
-        cache_Y=jnp.zeros((C, 1, 3)), cache_a=jnp.ones(C), cache_X0=jnp.zeros((C, 1, 1)),
-        cache_valid=jnp.zeros(C, bool),
+        cache=Cached(theta=ctl.prior.mean, Q=jnp.broadcast_to(jnp.eye(3), (C, 3, 3)),
+                     Y=jnp.zeros((C, 1, 3)), a=jnp.ones(C), X0=jnp.zeros((C, 1, 1))),
         warm=jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (C,) + v.shape),
                                     _warm_init(cfg, ctl)))
     acc = Acc(err_after=jnp.zeros(3), max_abs_angle=jnp.abs(_angles(cfg, xp)),
@@ -255,13 +258,14 @@ def _pre(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, k) -> _Pre:
     else:
         # only f1, f2, g enter the LMI (A, B); m1, m2, Δ act through uc and umax, which
         # the feasibility test below sees
-        th, th0 = theta[:, :3], ch.cache_theta[:, :3]
+        cc = ch.cache
+        th, th0 = theta[:, :3], cc.theta[:, :3]
         rel = jnp.max(jnp.abs(th - th0) / jnp.maximum(jnp.abs(th0), 1e-12), axis=-1)
         feasible = jax.vmap(
             lambda A_, B_, x_, u_, y_, Q_, Y_, a_, X_: lmi_jax.still_feasible(
                 _problem(cfg, ctl, A_, B_, x_, u_, y_), Q_, Y_, a_, X_, cfg.solver))(
-            A, B, x, umax, ymax, ch.cache_Q, ch.cache_Y, ch.cache_a, ch.cache_X0)
-        need = ~(ch.cache_valid & (rel <= cfg.theta_tol) & feasible) & ~skip_bound
+            A, B, x, umax, ymax, cc.Q, cc.Y, cc.a, cc.X0)
+        need = ~(ch.certified_once & (rel <= cfg.theta_tol) & feasible) & ~skip_bound
     return _Pre(theta, uc, umax, x, A, B, ymax, need, skip_bound)
 
 
@@ -294,14 +298,16 @@ def _warm_init(cfg: EngineConfig, ctl: Controls):
     return lmi_jax.warm_init(prob)
 
 
+def _solve_one(cfg: EngineConfig, ctl: Controls, A, B, x, umax, ymax, warm) -> _Sol:
+    """One channel's LMI solve at one step (one instance: vmap it)."""
+    res, w_next = lmi_jax.solve(_problem(cfg, ctl, A, B, x, umax, ymax), warm, cfg.solver)
+    return _Sol(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
+                certified=res.status == lmi_jax.CERTIFIED_CODE, warm=w_next)
+
+
 def _solve_batch(cfg: EngineConfig, ctl: Controls, pre: _Pre, warm):
     """The LMI solve of every (draw, channel) of the batch: leading axes (D, C)."""
-
-    def one(A, B, x, umax, ymax, w):
-        res, w_next = lmi_jax.solve(_problem(cfg, ctl, A, B, x, umax, ymax), w, cfg.solver)
-        return _Sol(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
-                    certified=res.status == lmi_jax.CERTIFIED_CODE, warm=w_next)
-
+    one = lambda *a: _solve_one(cfg, ctl, *a)  # noqa: E731
     return jax.vmap(jax.vmap(one))(pre.A, pre.B, pre.x, pre.umax, pre.ymax, warm)
 
 
@@ -331,11 +337,7 @@ def _solve_needed(cfg: EngineConfig, ctl: Controls, pre: _Pre, warm):
     order = jnp.argsort(~need, stable=True)
     order = jnp.concatenate([order, jnp.full(n_slices * cap - total, total, order.dtype)])
 
-    def one(A, B, x, umax, ymax, w):
-        res, w_next = lmi_jax.solve(_problem(cfg, ctl, A, B, x, umax, ymax), w, cfg.solver)
-        return _Sol(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
-                    certified=res.status == lmi_jax.CERTIFIED_CODE, warm=w_next)
-
+    one = lambda *a: _solve_one(cfg, ctl, *a)  # noqa: E731
     shapes = jax.eval_shape(jax.vmap(one), *inputs)
     out0 = jax.tree_util.tree_map(lambda sd: jnp.zeros(sd.shape, sd.dtype), shapes)
 
@@ -352,6 +354,12 @@ def _solve_needed(cfg: EngineConfig, ctl: Controls, pre: _Pre, warm):
     rounds = (count + cap - 1) // cap
     _, out = jax.lax.while_loop(lambda c: c[0] < rounds, body, (jnp.asarray(0), out0))
     return jax.tree_util.tree_map(lambda t: t.reshape((D, C) + t.shape[1:]), out)
+
+
+def _where_channel(mask, new, old):
+    """Per channel (leading axis), ``new`` where ``mask`` else ``old``, for a PyTree."""
+    return jax.tree_util.tree_map(
+        lambda n, o: jnp.where(mask.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old)
 
 
 def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol, k):
@@ -377,20 +385,13 @@ def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol
     # "uncertified" counts every step without a fresh certificate: failed solves and
     # umax ≤ 0; a cached step reuses a certified solution and is not counted.
     uncert = (solved & ~sol.certified) | pre.skip_bound
-    cache_hit = ~solved & ~pre.skip_bound & ch.cache_valid
+    cache_hit = ~solved & ~pre.skip_bound & ch.certified_once
     fallback = ~cert & ~cache_hit
     ch_n = Channels(
         window=window, e=tracking.integrate_error(ch.e, y, ycmd, cfg.dt), y_prev=y,
         theta=pre.theta, K=K, certified_once=ch.certified_once | cert,
-        cache_theta=jnp.where(cert[:, None], pre.theta, ch.cache_theta),
-        cache_Q=jnp.where(cert[:, None, None], sol.Q, ch.cache_Q),
-        cache_Y=jnp.where(cert[:, None, None], sol.Y, ch.cache_Y),
-        cache_a=jnp.where(cert, sol.a, ch.cache_a),
-        cache_X0=jnp.where(cert[:, None, None], sol.X0, ch.cache_X0),
-        cache_valid=ch.cache_valid | cert,
-        warm=jax.tree_util.tree_map(
-            lambda new, old: jnp.where(solved.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
-            sol.warm, ch.warm))
+        cache=_where_channel(cert, Cached(pre.theta, sol.Q, sol.Y, sol.a, sol.X0), ch.cache),
+        warm=_where_channel(solved, sol.warm, ch.warm))
 
     ang, rate = _angles(cfg, c.plant), _rates(cfg, c.plant)
     after = k >= cfg.settle_step

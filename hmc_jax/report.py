@@ -153,7 +153,7 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     folder = Path(folder)
     df, study, manifest = analysis.load_campaign(folder)
     out = Path(out) if out is not None else folder / "report"
-    summ = analysis.summary(folder)
+    summ = analysis.summary(folder, loaded=(df, study, manifest))
     flags = analysis.requirement_flags(df, study)
     req = pd.DataFrame(summ["requirements"])
     sens = pd.DataFrame(summ["sensitivity"])

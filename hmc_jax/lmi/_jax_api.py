@@ -167,11 +167,7 @@ def still_feasible(problem: JaxProblem, Q, Y, a, X0, config: JaxConfig = JaxConf
     """
     st = structure(problem)
     data, s, w = normalise(problem, config.x_floor)
-    X = None
-    if st.has_umax:
-        iu = 1.0 / problem.umax
-        X = iu[:, None] * X0 * iu[None, :]
-    v = pack(st, Q / s**2, Y / s**2, a / (w**2 * s**2), X)
+    v = _normalised_point(st, problem, Q, Y, a, X0, s, w)
     mats = block_matrices(st, data, v)
     mats["Q"] = Q / s**2
     ok = jnp.all(jnp.isfinite(v))
@@ -180,13 +176,19 @@ def still_feasible(problem: JaxProblem, Q, Y, a, X0, config: JaxConfig = JaxConf
     return ok
 
 
-def _warm_point(st, prob: JaxProblem, warm: WarmStart, s, w):
-    """The warm start in the new normalisation, and whether it is usable."""
+def _normalised_point(st, prob: JaxProblem, Q, Y, a, X0, s, w):
+    """The decision vector ``v`` of a caller-units point in the normalisation ``(s, w)``:
+    ``Q̃ = Q/s², Ỹ = Y/s², ã = a/(w²s²), X̃ = diag(1/umax) X₀ diag(1/umax)``."""
     X = None
     if st.has_umax:
         iu = 1.0 / prob.umax
-        X = iu[:, None] * warm.X0 * iu[None, :]
-    v = pack(st, warm.Q / s**2, warm.Y / s**2, warm.a / (w**2 * s**2), X)
+        X = iu[:, None] * X0 * iu[None, :]
+    return pack(st, Q / s**2, Y / s**2, a / (w**2 * s**2), X)
+
+
+def _warm_point(st, prob: JaxProblem, warm: WarmStart, s, w):
+    """The warm start in the new normalisation, and whether it is usable."""
+    v = _normalised_point(st, prob, warm.Q, warm.Y, warm.a, warm.X0, s, w)
     ok = warm.valid & jnp.all(jnp.isfinite(v))
     return jnp.where(ok, v, 0.0), ok
 
