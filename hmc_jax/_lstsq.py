@@ -105,3 +105,99 @@ def lstsq_qr(A, b):
     R, c = M[:n, :n], M[:n, n]
     z, _ = back_substitute(R, c)
     return z / s, triangular_cond(R)
+
+
+# --------------------------------------------------------------------------------------
+# Normal equations of a tiny symmetric system, unrolled to scalars.
+#
+# For the sliding identifier (gray_id, solver="sliding") the data arrive as a Gram
+# matrix, so the solve is a Cholesky factorisation M = L Lᵀ. With n ≤ 6 it is written
+# out entry by entry: every operation is elementwise on the leading (batch) axes, so
+# XLA fuses the whole factorisation into a handful of kernels instead of launching a
+# loop of tiny reductions (CPU cost here is per operation, not per flop).
+
+
+def _dot(xs, ys):
+    """Σ x_k y_k over two Python lists of arrays (None for an empty sum)."""
+    out = None
+    for x, y in zip(xs, ys):
+        out = x * y if out is None else out + x * y
+    return out
+
+
+def _cholesky(m, tol):
+    """Cholesky factor of the symmetric matrix given as a list of lists of arrays.
+
+    Column j's pivot d_j = m_jj − Σ_k L_jk² is accepted when d_j > tol. A pivot at or
+    below tol is treated as zero: 1/L_jj and column j of L are set to 0, so the solves
+    below leave unknown j at 0 and the others do not see it (the basic solution of a
+    rank-deficient system, as ``back_substitute`` gives from a QR factor). Only the
+    lower triangle is read. Returns ``(L, inv, ok)``: L[i][j] for i > j, inv[j] =
+    1/L_jj (0 where rejected), ok[j] the accepted pivots.
+    """
+    n = len(m)
+    L = [[None] * n for _ in range(n)]
+    inv, ok = [None] * n, [None] * n
+    for j in range(n):
+        s = _dot(L[j][:j], L[j][:j])
+        d = m[j][j] if s is None else m[j][j] - s
+        ok[j] = d > tol
+        inv[j] = jnp.where(ok[j], lax.rsqrt(jnp.where(ok[j], d, 1.0)), 0.0)
+        for i in range(j + 1, n):
+            s = _dot(L[i][:j], L[j][:j])
+            L[i][j] = (m[i][j] if s is None else m[i][j] - s) * inv[j]
+    return L, inv, ok
+
+
+def _entries(M):
+    n = M.shape[-1]
+    return [[M[..., i, j] for j in range(n)] for i in range(n)]
+
+
+def cholesky_solve_entries(m, b, tol):
+    """x with M x = b, M symmetric positive (semi)definite given entry by entry.
+
+    m: list of n lists of arrays (only m[i][j], j ≤ i, is read), b: list of n arrays.
+    Rejected pivots (≤ tol, see ``_cholesky``) leave their unknowns at 0.
+    Returns ``(x, ok)``, both lists of n arrays.
+    """
+    n = len(b)
+    L, inv, ok = _cholesky(m, tol)
+    y = [None] * n
+    for i in range(n):  # L y = b
+        s = _dot(L[i][:i], y[:i])
+        y[i] = (b[i] if s is None else b[i] - s) * inv[i]
+    x = [None] * n
+    for i in reversed(range(n)):  # Lᵀ x = y
+        s = _dot([L[k][i] for k in range(i + 1, n)], x[i + 1:])
+        x[i] = (y[i] if s is None else y[i] - s) * inv[i]
+    return x, ok
+
+
+def cholesky_inverse_trace_entries(m, tol):
+    """trace(M⁻¹) = ‖L⁻¹‖_F² of symmetric M given entry by entry, and whether every
+    pivot passed. L⁻¹ is formed by forward substitution on the identity, column by
+    column, and only its squared entries are summed (no n × n output is assembled)."""
+    n = len(m)
+    L, inv, ok = _cholesky(m, tol)
+    total, all_ok = None, ok[0]
+    for j in range(n):
+        W = [inv[j]]  # column j of L⁻¹, rows j..n−1
+        for i in range(j + 1, n):
+            W.append(-inv[i] * _dot(L[i][j:i], W))
+        s = _dot(W, W)
+        total = s if total is None else total + s
+        all_ok = all_ok & ok[j]
+    return total, all_ok
+
+
+def cholesky_solve(M, b, tol):
+    """``cholesky_solve_entries`` on arrays: M (..., n, n), b (..., n) → (x, ok) (..., n)."""
+    n = M.shape[-1]
+    x, ok = cholesky_solve_entries(_entries(M), [b[..., i] for i in range(n)], tol)
+    return jnp.stack(x, axis=-1), jnp.stack(ok, axis=-1)
+
+
+def cholesky_inverse_trace(M, tol):
+    """``cholesky_inverse_trace_entries`` on an array M (..., n, n)."""
+    return cholesky_inverse_trace_entries(_entries(M), tol)

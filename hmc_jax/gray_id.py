@@ -46,14 +46,18 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
-from ._lstsq import back_substitute, equilibrate, householder_triangularize, triangular_cond
+from ._lstsq import (back_substitute, cholesky_inverse_trace_entries, cholesky_solve_entries,
+                     equilibrate, householder_triangularize, triangular_cond)
 from .errors import HmcError
 
 PARAM_NAMES = ("f1", "f2", "g", "m1", "m2", "delta")
 METHODS = ("ago", "plain")
+SOLVERS = ("sliding", "qr")
 
 #: Status bit flags (combine with |): 0 means a clean, data-dominated estimate.
 STATUS_OK = 0
@@ -92,6 +96,7 @@ class IdentifierConfig(NamedTuple):
     free: tuple = (True,) * 6  # False: entry held at prior.mean
     project: bool = True  # clip free entries to [prior.lo, prior.hi]
     cond_max: float = 1e8  # above this the data are flagged ill-conditioned
+    solver: str = "sliding"  # identify_window: "sliding" (Gram sums, Cholesky) or "qr"
 
 
 class Estimate(NamedTuple):
@@ -115,6 +120,8 @@ def check_config(config: IdentifierConfig) -> None:
         raise GrayIdInputError("free has no True entry: nothing to identify")
     if not config.ridge >= 0:
         raise GrayIdInputError(f"ridge={config.ridge!r}; need ≥ 0")
+    if config.solver not in SOLVERS:
+        raise GrayIdInputError(f"solver={config.solver!r}; allowed: {SOLVERS}")
 
 
 def regression_data(y, u, c1, c2, method="ago"):
@@ -167,10 +174,18 @@ def identify(y, u, c1, c2, prior: Prior, config: IdentifierConfig) -> Estimate:
     theta = theta0.at[free].add(z / s)
 
     finite = jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(B)) & jnp.all(jnp.isfinite(D))
+    return _finish(theta, finite, cond, prior, config, free)
+
+
+def _finish(theta, finite, cond, prior, config, free) -> Estimate:
+    """Shared tail of both solvers: non-finite fallback, box clip, status flags."""
+    theta0 = jnp.asarray(prior.mean, theta.dtype)
     theta = jnp.where(finite, theta, theta0)
     if config.project:
-        lo, hi = jnp.asarray(prior.lo, y.dtype), jnp.asarray(prior.hi, y.dtype)
-        clipped = theta.at[free].set(jnp.clip(theta[free], lo[free], hi[free]))
+        lo, hi = jnp.asarray(prior.lo, theta.dtype), jnp.asarray(prior.hi, theta.dtype)
+        mask = np.zeros(6, bool)
+        mask[np.asarray(free)] = True
+        clipped = jnp.where(mask, jnp.clip(theta, lo, hi), theta)
         projected = jnp.any(clipped != theta)
         theta = clipped
     else:
@@ -181,14 +196,63 @@ def identify(y, u, c1, c2, prior: Prior, config: IdentifierConfig) -> Estimate:
     return Estimate(theta=theta, cond=cond, projected=projected, status=status)
 
 
+class Moments(NamedTuple):
+    """Sums over the window's regression rows a_j = [φ_j, y(j+1)] (7,), j = 1..n, n = N−1.
+
+    A_k = Σ_{j≤k} a_j are the 1-AGO rows [B¹ | D¹]; the last column is the target.
+    """
+
+    ago_gram: jnp.ndarray  # (7, 7) Σ_k A_k A_kᵀ = [B¹ D¹]ᵀ[B¹ D¹]
+    ago_sum: jnp.ndarray  # (7,) Σ_k A_k
+    ago_last: jnp.ndarray  # (7,) A_n = Σ_j a_j (the last AGO row)
+    plain_gram: jnp.ndarray  # (7, 7) Σ_j a_j a_jᵀ = [B⁰ D⁰]ᵀ[B⁰ D⁰]
+
+
 class Window(NamedTuple):
-    """Fixed-size shift buffer of the last N+1 outputs and N inputs (a PyTree)."""
+    """Fixed-size shift buffer of the last N+1 outputs and N inputs, plus the sums of
+    the sliding solver (a PyTree of fixed-shape arrays, fit for a ``lax.scan`` carry)."""
 
     y: jnp.ndarray  # (N+1,) oldest first; y[-1] is the latest measurement
     u: jnp.ndarray  # (N,) u[j] is the input that produced y[j+1]
     c1: jnp.ndarray  # (N,) coupling signals aligned with u
     c2: jnp.ndarray  # (N,)
     count: jnp.ndarray  # () int32: valid outputs held, saturating at N+1
+    sums: Moments  # of the rows now in the window, slid by window_push
+    fresh: Moments  # of the rows pushed since the last refresh, by additions only
+    phase: jnp.ndarray  # () int32: pushes since the last refresh, 0..N−2
+
+
+def _rows(y, u, c1, c2):
+    """Raw rows a_j = [y(j), y(j−1), u(j), c1(j), c2(j), 1, y(j+1)], j = 1..N−1: (N−1, 7)."""
+    B, D = regression_data(y, u, c1, c2, "plain")
+    return jnp.concatenate([B, D[:, None]], axis=1)
+
+
+def window_moments(y, u, c1, c2) -> Moments:
+    """The ``Moments`` of a window's data computed from scratch (cumsum and products)."""
+    a = _rows(*(jnp.asarray(v, float) for v in (y, u, c1, c2)))
+    A = jnp.cumsum(a, axis=0)
+    return Moments(A.T @ A, jnp.sum(A, axis=0), A[-1], a.T @ a)
+
+
+def _zero_moments(dtype) -> Moments:
+    return Moments(jnp.zeros((7, 7), dtype), jnp.zeros(7, dtype), jnp.zeros(7, dtype),
+                   jnp.zeros((7, 7), dtype))
+
+
+def window_of(y, u, c1, c2, count=None) -> Window:
+    """A window holding the data y (N+1,), u, c1, c2 (N,), its sums computed exactly.
+
+    count defaults to N+1 (full); the next refresh comes after N−1 pushes.
+    """
+    y, u, c1, c2 = (jnp.asarray(a, float) for a in (y, u, c1, c2))
+    N = u.shape[0]
+    if not N >= 2 or y.shape != (N + 1,) or any(a.shape != (N,) for a in (c1, c2)):
+        raise GrayIdInputError(f"shapes y{y.shape} u{u.shape} c1{c1.shape} c2{c2.shape}; "
+                               f"need y (N+1,) and u, c1, c2 (N,) with N ≥ 2")
+    count = jnp.asarray(N + 1 if count is None else count, jnp.int32)
+    return Window(y, u, c1, c2, count, window_moments(y, u, c1, c2),
+                  _zero_moments(y.dtype), jnp.asarray(0, jnp.int32))
 
 
 def window_init(N: int, y0=0.0, u0=0.0, c10=0.0, c20=0.0) -> Window:
@@ -196,16 +260,60 @@ def window_init(N: int, y0=0.0, u0=0.0, c10=0.0, c20=0.0) -> Window:
     if not (isinstance(N, int) and N >= 2):
         raise GrayIdInputError(f"N={N!r}; need an int ≥ 2")
     full = lambda v, k: jnp.full((k,), v, dtype=float)
-    return Window(full(y0, N + 1), full(u0, N), full(c10, N), full(c20, N),
-                  jnp.asarray(1, jnp.int32))
+    return window_of(full(y0, N + 1), full(u0, N), full(c10, N), full(c20, N), count=1)
+
+
+def _slide(m: Moments, a_old, a_new, n) -> Moments:
+    """Moments after dropping the oldest row a_old and appending a_new (n rows kept).
+
+    AGO rows of the new window are A_k − a_old (k = 2..n) and A_last' = A_n − a_old +
+    a_new. Shifting all n old rows by −a_old maps A_1 = a_old to 0, so
+    G' = G − S a_oldᵀ − a_old Sᵀ + n a_old a_oldᵀ + A_last' A_last'ᵀ,
+    S' = S − n a_old + A_last', written with w = S − (n/2) a_old as G − (X + Xᵀ) + …,
+    X = w a_oldᵀ, which keeps G' exactly symmetric. Every term is bounded by the window,
+    so nothing grows with time; rounding still accumulates, which the refresh bounds.
+    """
+    last = m.ago_last - a_old + a_new
+    X = jnp.outer(m.ago_sum - (0.5 * n) * a_old, a_old)
+    gram = (m.ago_gram - (X + X.T)) + jnp.outer(last, last)
+    plain = (m.plain_gram - jnp.outer(a_old, a_old)) + jnp.outer(a_new, a_new)
+    return Moments(gram, m.ago_sum - n * a_old + last, last, plain)
+
+
+def _accumulate(m: Moments, a_new) -> Moments:
+    """Moments of the rows pushed since the last refresh, one more row (additions only)."""
+    last = m.ago_last + a_new
+    return Moments(m.ago_gram + jnp.outer(last, last), m.ago_sum + last, last,
+                   m.plain_gram + jnp.outer(a_new, a_new))
 
 
 def window_push(window: Window, y_new, u, c1, c2) -> Window:
-    """Shift in y(k) and the u(k−1), c1(k−1), c2(k−1) that led to it (pure)."""
-    shift = lambda buf, v: jnp.concatenate([buf[1:], jnp.asarray(v, buf.dtype)[None]])
+    """Shift in y(k) and the u(k−1), c1(k−1), c2(k−1) that led to it (pure).
+
+    The sums slide by O(1) updates (``_slide``). A second set, ``fresh``, is rebuilt
+    from zero by additions only; once it has seen N−1 pushes it covers exactly the
+    window's rows and replaces the slid sums (the refresh), so rounding from the
+    downdates never builds up over more than N−1 steps. The refresh is an elementwise
+    select, the same cost every step, so it vmaps without a branch.
+    """
+    y, dt = window.y, window.y.dtype
     N = window.u.shape[0]
-    return Window(shift(window.y, y_new), shift(window.u, u), shift(window.c1, c1),
-                  shift(window.c2, c2), jnp.minimum(window.count + 1, N + 1))
+    n = N - 1
+    one = jnp.ones((), dt)
+    val = lambda v: jnp.asarray(v, dt)
+    a_old = jnp.stack([y[1], y[0], window.u[1], window.c1[1], window.c2[1], one, y[2]])
+    a_new = jnp.stack([y[N], y[N - 1], val(u), val(c1), val(c2), one, val(y_new)])
+    sums = _slide(window.sums, a_old, a_new, n)
+    fresh = _accumulate(window.fresh, a_new)
+    phase = window.phase + 1
+    refresh = phase >= n
+    pick = lambda a, b: jax.tree_util.tree_map(lambda p, q: jnp.where(refresh, p, q), a, b)
+    sums = pick(fresh, sums)
+    fresh = pick(_zero_moments(dt), fresh)
+    shift = lambda buf, v: jnp.concatenate([buf[1:], val(v)[None]])
+    return Window(shift(y, y_new), shift(window.u, u), shift(window.c1, c1),
+                  shift(window.c2, c2), jnp.minimum(window.count + 1, N + 1),
+                  sums, fresh, jnp.where(refresh, 0, phase).astype(jnp.int32))
 
 
 def window_ready(window: Window) -> jnp.ndarray:
@@ -219,5 +327,66 @@ def window_data(window: Window):
 
 
 def identify_window(window: Window, prior: Prior, config: IdentifierConfig) -> Estimate:
-    """``identify`` on a ``Window``."""
-    return identify(*window_data(window), prior, config)
+    """Identify θ from a ``Window``: ``config.solver`` "sliding" (default) solves from the
+    window's sums (``identify_moments``), "qr" runs ``identify`` on its buffers."""
+    if config.solver == "qr":
+        return identify(*window_data(window), prior, config)
+    check_config(config)
+    if window.u.shape[-1] != config.window:
+        raise GrayIdInputError(f"window holds N={window.u.shape[-1]}; config.window="
+                               f"{config.window}")
+    return identify_moments(window.sums, prior, config)
+
+
+def identify_moments(m: Moments, prior: Prior, config: IdentifierConfig) -> Estimate:
+    """``identify``'s estimate from the Gram matrix of the window (normal equations).
+
+    Same problem as ``identify``: rows and target divided by rms(D), solve for the
+    deviation δ = θ − θ0 of the free entries, columns equilibrated, Tikhonov weight
+    √ridge/(σ_i s_i) capped at 1/eps, box clip. With G the (7, 7) Gram matrix of
+    [B | D], the equilibrated normal equations are (C + diag(p²)) z = b with
+    C_ij = G_ij/√(G_ii G_jj), b_i = (G_iD − Σ_j G_ij θ0_j)/(√G_ii · unit) and δ = z/s,
+    s_i = √G_ii/unit; both C and C + diag(p²) are factorised by an unrolled Cholesky
+    (``_lstsq.cholesky_inverse``). cond = √(trace C · trace C⁻¹) equals the QR path's
+    κ_F(R) in exact arithmetic; a pivot of C at or below n·eps (κ beyond about
+    1/√(n·eps) ≈ 3·10⁷) reports +inf.
+    """
+    check_config(config)
+    G = m.ago_gram if config.method == "ago" else m.plain_gram
+    dt = G.dtype
+    eps, tiny = jnp.finfo(dt).eps, jnp.finfo(dt).tiny
+    rows = config.window - 1
+    free = [int(i) for i in np.flatnonzero(np.asarray(config.free))]
+    nf = len(free)
+    theta0, sigma = jnp.asarray(prior.mean, dt), jnp.asarray(prior.scale, dt)
+    # Entry by entry: every value below is one number per batch element, so XLA fuses
+    # the whole solve into few kernels (see _lstsq's note on the unrolled Cholesky).
+    g = [[G[i, j] for j in range(7)] for i in range(7)]
+    d = [g[i][i] for i in range(7)]
+    rms_D = jnp.sqrt(d[6] / rows)
+    rms_B = jnp.sqrt(sum(d[:6]) / (6 * rows))
+    unit = jnp.maximum(jnp.maximum(rms_D, eps * rms_B), tiny)
+    pos = [d[i] > 0 for i in free]
+    rnorm = [jnp.where(ok, lax.rsqrt(jnp.where(ok, d[i], 1.0)), 1.0)  # 1/‖B_i‖ (0 → 1)
+             for ok, i in zip(pos, free)]
+    s = [jnp.where(ok, 1.0 / (r * unit), 1.0) for ok, r in zip(pos, rnorm)]
+    C = [[g[i][j] * rnorm[a] * rnorm[b] for b, j in enumerate(free)]
+         for a, i in enumerate(free)]
+    rhs = [(g[i][6] - sum(g[i][j] * theta0[j] for j in range(6))) * (rnorm[a] / unit)
+           for a, i in enumerate(free)]
+    p2 = [jnp.minimum(jnp.sqrt(config.ridge) / jnp.maximum(sigma[i] * s[a], tiny), 1.0 / eps)
+          ** 2 for a, i in enumerate(free)]
+
+    tol = nf * eps
+    tr_inv, regular = cholesky_inverse_trace_entries(C, tol)
+    cond = jnp.where(regular, jnp.sqrt(sum(C[a][a] for a in range(nf)) * tr_inv), jnp.inf)
+    Cr = [[C[a][b] + p2[a] if a == b else C[a][b] for b in range(nf)] for a in range(nf)]
+    z, _ = cholesky_solve_entries(Cr, rhs, tol)
+    # δ as a sum of one-hot rows, not a stack: each δ_i (a division) is then computed
+    # once and stored, where a stack would make XLA recompute the whole solve for every
+    # entry of its output (about twice the cost of identify_moments measured).
+    eye = np.eye(6)
+    delta = sum((z[a] / s[a]) * eye[i] for a, i in enumerate(free))
+    theta = theta0 + delta
+    finite = jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(G))
+    return _finish(theta, finite, cond, prior, config, free)
