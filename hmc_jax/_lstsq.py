@@ -129,24 +129,32 @@ def _cholesky(m, tol):
     """Cholesky factor of the symmetric matrix given as a list of lists of arrays.
 
     Column j's pivot d_j = m_jj − Σ_k L_jk² is accepted when d_j > tol. A pivot at or
-    below tol is treated as zero: 1/L_jj and column j of L are set to 0, so the solves
-    below leave unknown j at 0 and the others do not see it (the basic solution of a
-    rank-deficient system, as ``back_substitute`` gives from a QR factor). Only the
-    lower triangle is read. Returns ``(L, inv, ok)``: L[i][j] for i > j, inv[j] =
-    1/L_jj (0 where rejected), ok[j] the accepted pivots.
+    below tol is treated as zero: column j of L is set to 0 and ``_div`` by its L_jj
+    gives 0, so the solves leave unknown j at 0 and the others do not see it (the basic
+    solution of a rank-deficient system, as ``back_substitute`` gives from a QR factor).
+    Only the lower triangle is read. Returns ``(L, diag, ok)``: L[i][j] for i > j,
+    diag[j] = L_jj (1 where rejected), ok[j] the accepted pivots.
     """
     n = len(m)
     L = [[None] * n for _ in range(n)]
-    inv, ok = [None] * n, [None] * n
+    diag, ok = [None] * n, [None] * n
     for j in range(n):
         s = _dot(L[j][:j], L[j][:j])
         d = m[j][j] if s is None else m[j][j] - s
         ok[j] = d > tol
-        inv[j] = jnp.where(ok[j], lax.rsqrt(jnp.where(ok[j], d, 1.0)), 0.0)
+        diag[j] = jnp.sqrt(jnp.where(ok[j], d, 1.0))
         for i in range(j + 1, n):
             s = _dot(L[i][:j], L[j][:j])
-            L[i][j] = (m[i][j] if s is None else m[i][j] - s) * inv[j]
-    return L, inv, ok
+            L[i][j] = _div(m[i][j] if s is None else m[i][j] - s, diag[j], ok[j])
+    return L, diag, ok
+
+
+def _div(num, den, ok):
+    """num / den where ok, else 0. A true division, not a product with 1/den: XLA
+    treats a division as expensive, so a value used by several later entries is
+    computed once and stored instead of being recomputed inside every consumer (which
+    made the unrolled solve about five times slower)."""
+    return jnp.where(ok, num / den, 0.0)
 
 
 def _entries(M):
@@ -162,15 +170,15 @@ def cholesky_solve_entries(m, b, tol):
     Returns ``(x, ok)``, both lists of n arrays.
     """
     n = len(b)
-    L, inv, ok = _cholesky(m, tol)
+    L, diag, ok = _cholesky(m, tol)
     y = [None] * n
     for i in range(n):  # L y = b
         s = _dot(L[i][:i], y[:i])
-        y[i] = (b[i] if s is None else b[i] - s) * inv[i]
+        y[i] = _div(b[i] if s is None else b[i] - s, diag[i], ok[i])
     x = [None] * n
     for i in reversed(range(n)):  # Lᵀ x = y
         s = _dot([L[k][i] for k in range(i + 1, n)], x[i + 1:])
-        x[i] = (y[i] if s is None else y[i] - s) * inv[i]
+        x[i] = _div(y[i] if s is None else y[i] - s, diag[i], ok[i])
     return x, ok
 
 
@@ -179,12 +187,12 @@ def cholesky_inverse_trace_entries(m, tol):
     pivot passed. L⁻¹ is formed by forward substitution on the identity, column by
     column, and only its squared entries are summed (no n × n output is assembled)."""
     n = len(m)
-    L, inv, ok = _cholesky(m, tol)
+    L, diag, ok = _cholesky(m, tol)
     total, all_ok = None, ok[0]
     for j in range(n):
-        W = [inv[j]]  # column j of L⁻¹, rows j..n−1
+        W = [_div(1.0, diag[j], ok[j])]  # column j of L⁻¹, rows j..n−1
         for i in range(j + 1, n):
-            W.append(-inv[i] * _dot(L[i][j:i], W))
+            W.append(_div(-_dot(L[i][j:i], W), diag[i], ok[i]))
         s = _dot(W, W)
         total = s if total is None else total + s
         all_ok = all_ok & ok[j]
