@@ -170,7 +170,12 @@ def identify(y, u, c1, c2, prior: Prior, config: IdentifierConfig) -> Estimate:
     top = jnp.concatenate([R, c[:, None]], axis=1)
     bottom = jnp.concatenate([jnp.diag(p), jnp.zeros((n, 1), y.dtype)], axis=1)
     M2 = householder_triangularize(jnp.concatenate([top, bottom], axis=0), n)
-    z, _ = back_substitute(M2[:n, :n], M2[:n, n])
+    # Pivots are judged against the data's R, not against M2's largest pivot: a pinned
+    # entry (σ_i = 0, pivot ≈ 1/eps) would otherwise zero every other unknown.
+    R2 = M2[:n, :n]
+    d_max = jnp.maximum(jnp.max(jnp.abs(jnp.diagonal(R))), jnp.finfo(y.dtype).tiny)
+    rtol = n * eps * d_max / jnp.maximum(jnp.max(jnp.abs(jnp.diagonal(R2))), d_max)
+    z, _ = back_substitute(R2, M2[:n, n], rtol)
     theta = theta0.at[free].add(z / s)
 
     finite = jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(B)) & jnp.all(jnp.isfinite(D))
