@@ -275,14 +275,13 @@ def _slide(m: Moments, a_old, a_new, n) -> Moments:
     a_new. Shifting all n old rows by −a_old maps A_1 = a_old to 0, so
     G' = G − S a_oldᵀ − a_old Sᵀ + n a_old a_oldᵀ + A_last' A_last'ᵀ,
     S' = S − n a_old + A_last', written with w = S − (n/2) a_old as
-    G − (w a_oldᵀ + a_old wᵀ) + …, which keeps G' exactly symmetric. Every term is
-    bounded by the window, so nothing grows with time; rounding still accumulates, which
-    the refresh bounds.
+    G − (w a_oldᵀ + a_old wᵀ) + …. Every term is bounded by the window, so nothing grows
+    with time; rounding still accumulates, which the refresh bounds. (G' is symmetric
+    to rounding only: XLA may fuse products and sums into multiply-adds.)
     """
     last = m.ago_last - a_old + a_new
     w = m.ago_sum - (0.5 * n) * a_old
-    # w_i a_j + a_i w_j is the same sum of the same two products at (i, j) and (j, i):
-    # exactly symmetric, and no transpose inside the fused update.
+    # two outer products rather than X + Xᵀ: no transpose inside the fused update
     gram = (m.ago_gram - (jnp.outer(w, a_old) + jnp.outer(a_old, w))) + jnp.outer(last, last)
     plain = (m.plain_gram - jnp.outer(a_old, a_old)) + jnp.outer(a_new, a_new)
     return Moments(gram, m.ago_sum - n * a_old + last, last, plain)

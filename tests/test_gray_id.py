@@ -494,7 +494,6 @@ def test_sliding_sums_stay_at_the_batch_sums():
         print(f"{name}: max equilibrated error {err.max():.1e}, at a refresh "
               f"{err[phase == 0].max():.1e}")
         assert err.max() < 1e-12 and err[phase == 0].max() < 1e-14
-        np.testing.assert_array_equal(a, np.swapaxes(a, 1, 2))  # exactly symmetric
     for name in ("ago_sum", "ago_last"):
         a, b = np.asarray(getattr(sums, name)), np.asarray(getattr(ref, name))
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
