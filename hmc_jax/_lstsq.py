@@ -1,4 +1,5 @@
-"""Small dense least squares in plain ``jax.numpy``: Householder QR, no LAPACK.
+"""Small dense least squares in plain ``jax.numpy``: Householder QR and an unrolled
+Cholesky, no LAPACK.
 
 Why not ``jnp.linalg.qr`` / ``lstsq`` / ``solve``: those lower to LAPACK custom calls on
 CPU, and a batched engine that ran them inside ``lax.scan`` deadlocked on this machine.
@@ -10,7 +11,9 @@ Method (Golub & Van Loan, *Matrix Computations*, 4th ed., Alg. 5.1.1 and §5.3.3
 for column i, the reflector H_i = I − β v vᵀ with v = x + sign(x₀)‖x‖e₁ maps the
 sub-column x = A[i:, i] to −sign(x₀)‖x‖e₁. Applying H_n⋯H_1 to the augmented matrix
 [A | b] gives [R | c] with Qᵀb = c on top; min‖Ax − b‖ is solved by R x = c[:n].
-The normal equations (AᵀA)x = Aᵀb are never formed: they square the condition number.
+The QR path never forms the normal equations (AᵀA)x = Aᵀb: they square the condition
+number. The Cholesky functions below solve exactly those, for the caller that only has
+the Gram matrix (``gray_id``'s sliding solver, which equilibrates and regularises first).
 """
 from __future__ import annotations
 
@@ -111,10 +114,16 @@ def lstsq_qr(A, b):
 # Normal equations of a tiny symmetric system, unrolled to scalars.
 #
 # For the sliding identifier (gray_id, solver="sliding") the data arrive as a Gram
-# matrix, so the solve is a Cholesky factorisation M = L Lᵀ. With n ≤ 6 it is written
-# out entry by entry: every operation is elementwise on the leading (batch) axes, so
-# XLA fuses the whole factorisation into a handful of kernels instead of launching a
-# loop of tiny reductions (CPU cost here is per operation, not per flop).
+# matrix, so the solve is a Cholesky factorisation M = L Lᵀ (Golub & Van Loan,
+# Alg. 4.2.1, column by column) and two triangular substitutions. With n ≤ 6 it is
+# written out entry by entry on lists of arrays: every operation is elementwise on the
+# leading (batch) axes, with no n-sized arrays, reductions or loops, which XLA on CPU
+# runs far faster than masked vector steps for matrices this small. Two XLA habits
+# shape the code: it recomputes cheap shared values inside every consumer kernel but
+# stores expensive ones (divisions, square roots), hence ``_div``; and a fused kernel
+# whose output stacks several such values recomputes the shared work for each entry,
+# so callers should combine results without ``jnp.stack`` where it matters (gray_id
+# sums one-hot rows).
 
 
 def _dot(xs, ys):

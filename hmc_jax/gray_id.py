@@ -41,6 +41,21 @@ by Householder QR (``_lstsq``). Tikhonov rows √ridge·(θ_i − θ0_i)/σ_i ar
 under the data R and a second small QR gives the estimate, which is finally clipped to
 the a-priori box [lo, hi] (the paper: parameter ranges are known a priori). Clipping
 is a projection of the unconstrained solution, not a box-constrained LS solve.
+
+**Sliding solver** (``identify_window``'s default, ``solver="sliding"``). The same
+problem solved from the window's Gram matrix G = [B | D]ᵀ[B | D] (7 × 7), which
+``window_push`` keeps up to date by O(1) updates instead of refactorising N−1 rows
+every step (``Moments``; for AGO the rows of the next window are the old rows minus
+the dropped raw row, a rank-two update plus the new last row). A second set of sums,
+rebuilt from zero by additions only, replaces the slid one every N−1 pushes (the
+refresh), so the rounding of the downdates never accumulates beyond N−1 steps. The
+estimate then comes from the equilibrated normal equations (C + diag p²) z = b with
+C_ij = G_ij/√(G_ii G_jj) (an unrolled Cholesky in ``_lstsq``), and cond =
+√(trace C · trace C⁻¹), which is the QR path's κ_F(R) in exact arithmetic. Normal
+equations square the condition number: with the ridge (default 1e-6) the two solvers
+agree to ~1e-9 of the prior scale on closed-loop windows; with ridge 0 the difference
+grows like κ_F²·eps (docs/gray-identification.md has the measurements). ``identify``
+itself always solves by QR (it has no sums); it is the reference of the sliding path.
 """
 from __future__ import annotations
 
@@ -104,6 +119,7 @@ class Estimate(NamedTuple):
 
     theta: jnp.ndarray  # (6,) [f1, f2, g, m1, m2, Δ]
     cond: jnp.ndarray  # () κ_F of the equilibrated data block (free columns); inf if singular
+    #                    (sliding solver: inf from about 3e7 up, see identify_moments)
     projected: jnp.ndarray  # () bool: the box clip was active
     status: jnp.ndarray  # () int32: bit flags STATUS_*
 
@@ -335,7 +351,13 @@ def window_data(window: Window):
 
 def identify_window(window: Window, prior: Prior, config: IdentifierConfig) -> Estimate:
     """Identify θ from a ``Window``: ``config.solver`` "sliding" (default) solves from the
-    window's sums (``identify_moments``), "qr" runs ``identify`` on its buffers."""
+    window's sums (``identify_moments``), "qr" runs ``identify`` on its buffers.
+
+    The two differ by rounding (tests/test_gray_id.py states the tolerance), and in
+    two corner cases: cond (see ``identify_moments``), and after a non-finite sample,
+    which the slid sums keep until the first refresh after it has left the window
+    (up to N−1 pushes longer than QR, which recovers as soon as it has left).
+    """
     if config.solver == "qr":
         return identify(*window_data(window), prior, config)
     check_config(config)
@@ -353,10 +375,15 @@ def identify_moments(m: Moments, prior: Prior, config: IdentifierConfig) -> Esti
     √ridge/(σ_i s_i) capped at 1/eps, box clip. With G the (7, 7) Gram matrix of
     [B | D], the equilibrated normal equations are (C + diag(p²)) z = b with
     C_ij = G_ij/√(G_ii G_jj), b_i = (G_iD − Σ_j G_ij θ0_j)/(√G_ii · unit) and δ = z/s,
-    s_i = √G_ii/unit; both C and C + diag(p²) are factorised by an unrolled Cholesky
-    (``_lstsq.cholesky_inverse``). cond = √(trace C · trace C⁻¹) equals the QR path's
-    κ_F(R) in exact arithmetic; a pivot of C at or below n·eps (κ beyond about
-    1/√(n·eps) ≈ 3·10⁷) reports +inf.
+    s_i = √G_ii/unit; C + diag(p²) is solved and C factorised by an unrolled Cholesky
+    (``_lstsq.cholesky_solve_entries``, ``cholesky_inverse_trace_entries``).
+    cond = √(trace C · trace C⁻¹) equals the QR path's κ_F(R) in exact arithmetic; a
+    pivot of C at or below n·eps (κ beyond about 1/√(n·eps) ≈ 3·10⁷) reports +inf, so
+    with cond_max = 1e8 windows with κ_F between about 3e7 and 1e8 are flagged here and
+    not by QR. A pivot of C + diag(p²) at or below n·eps (ridge 0 and dependent
+    columns) leaves its unknown at the prior mean: the basic solution of the others.
+    Non-finite sums (non-finite data, or |y| beyond about 1e150) flag
+    STATUS_NONFINITE and return the prior mean.
     """
     check_config(config)
     G = m.ago_gram if config.method == "ago" else m.plain_gram
