@@ -11,8 +11,11 @@ the buffer-only push it had; ``new``: the default ``IdentifierConfig`` (sliding 
 sums, unrolled Cholesky) with ``window_push``. Both start from the same full windows
 (``gray_id.window_of``) of closed-loop-like data (``closed_loop``) and are fed the same
 samples. Times are the best of ``repeats`` runs (the median is reported too), in µs of
-wall time per draw-step for all channels; ``ratio`` = old/new. The largest difference
-between the two estimates over the run, in units of the prior scale σ, comes with them.
+wall time per draw-step for all channels; ``ratio`` = old/new. The CPU time of the
+process (all threads) per draw-step and the load averages before and after come with
+them: other processes on the machine inflate wall times, the QR path's far more. The
+largest difference between the two estimates over the run, in units of the prior
+scale σ, is reported too.
 """
 from __future__ import annotations
 
@@ -106,16 +109,18 @@ def measure(draws=64, channels=3, steps=200, window=100, noise=1.7e-3, repeats=5
     config = gray_id.IdentifierConfig(N)
     variants = {"old": _program(config._replace(solver="qr"), _old_push),
                 "new": _program(config, gray_id.window_push)}
-    out, times, compile_s = {}, {k: [] for k in variants}, {}
+    out, times, cpu, compile_s = {}, {k: [] for k in variants}, {k: [] for k in variants}, {}
+    load_before = os.getloadavg()
     for k, f in variants.items():
         t = time.perf_counter()
         out[k] = np.asarray(jax.block_until_ready(f(w0, prior, xs)))
         compile_s[k] = time.perf_counter() - t
     for _ in range(repeats):  # interleaved, so a change of machine load hits both
         for k, f in variants.items():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             jax.block_until_ready(f(w0, prior, xs))
             times[k].append((time.perf_counter() - t) / (steps * draws) * 1e6)
+            cpu[k].append((time.process_time() - c) / (steps * draws) * 1e6)
     best = {k: min(v) for k, v in times.items()}
     diff = np.abs(out["old"] - out["new"]) / np.asarray(base.scale)
     return {
@@ -126,6 +131,9 @@ def measure(draws=64, channels=3, steps=200, window=100, noise=1.7e-3, repeats=5
         "ratio_old_over_new": best["old"] / best["new"],
         "old_qr_us_per_draw_step_median": float(np.median(times["old"])),
         "new_us_per_draw_step_median": float(np.median(times["new"])),
+        "old_qr_cpu_us_per_draw_step": min(cpu["old"]),
+        "new_cpu_us_per_draw_step": min(cpu["new"]),
+        "load_average_1min_before_after": [load_before[0], os.getloadavg()[0]],
         "target_us_per_draw_step": TARGET_US,
         "target_met": bool(best["new"] <= TARGET_US),
         "max_abs_theta_diff_over_prior_scale": float(diff.max()),
