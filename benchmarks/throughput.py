@@ -1,14 +1,19 @@
 """Throughput of the batched engine against the reference path, on the same draws.
 
-    python benchmarks/throughput.py --json OUT.json [--study STUDY] [--steps 200]
-        [--draws 64] [--ref-draws 2] [--memory-draws 4096 --memory-steps 2000]
+    python benchmarks/throughput.py --json OUT.json [--study STUDY] [--steps 1000]
+        [--draws 64] [--ref-draws 2] [--modes every_step,cached,tracking]
+        [--memory-draws 4096 --memory-steps 2000]
 
 (a) reference: hmc_jax.simulate (Python loop, cvxpy + Clarabel) on draws 0..R-1;
 (b) engine, lmi.resolve = "every_step", on draws 0..D-1 (the first R are (a)'s draws);
-(c) engine, "cached", on the same draws.
+(c) engine, "cached", and (d) "tracking" (path-following, the study's
+lmi.iterations_per_step), on the same draws.
 Rates are draw-steps per second (one draw advanced by one 0.01 s control period, all
-channels) after compilation; the ratios are (b)/(a) and (c)/(a), measured in this one
-process. ``compile_s`` is the first call minus a second, compiled call. Agreement: the
+channels) after compilation; the ratios are (b)/(a), (c)/(a) and (d)/(a), measured in
+this one process. The default horizon, 1,000 steps (10 s), is representative of a
+campaign: a shorter one spends most of its steps before the 100-sample identification
+window fills and in the opening transient, which flatters ``cached`` and burdens
+``tracking`` (its re-solves are in the first 2 s). ``compile_s`` is the first call minus a second, compiled call. Agreement: the
 largest difference of the per-draw metrics of (b) and (c) from (a) on the shared draws.
 Memory: ``peak_rss_mb`` of this process, and XLA's own memory analysis of the compiled
 program for --memory-draws x --memory-steps (compiled, not run).
@@ -62,7 +67,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", required=True)
     ap.add_argument("--study", default=str(ROOT / "studies/mc/aero_uniform.toml"))
-    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--modes", default="every_step,cached,tracking")
     ap.add_argument("--draws", type=int, default=64)
     ap.add_argument("--ref-draws", type=int, default=2)
     ap.add_argument("--memory-draws", type=int, default=4096)
@@ -83,10 +89,12 @@ def main(argv=None):
     t_ref = time.perf_counter() - t0
     rate_ref = R * args.steps / t_ref
 
-    res = {"study": args.study, "steps": args.steps, "draws_engine": D, "draws_reference": R,
+    res = {"study": args.study, "steps": args.steps, "horizon_s": args.steps * st.sim.dt_s,
+           "draws_engine": D, "draws_reference": R,
            "device": str(jax.devices()[0]), "platform": platform.platform(),
            "draw_steps_per_s_reference": rate_ref}
-    for resolve in ("every_step", "cached"):
+    modes = args.modes.split(",")
+    for resolve in modes:
         out, compile_s, run_s = _engine(st, batch, resolve)
         rows = outcome_rows(out, st, np.arange(D))
         rate = D * args.steps / run_s
@@ -94,10 +102,17 @@ def main(argv=None):
         res[f"ratio_{resolve}"] = rate / rate_ref
         res[f"compile_s_{resolve}"] = compile_s
         res[f"lmi_resolves_per_draw_{resolve}"] = float(rows["lmi_resolves"].mean())
+        res[f"lmi_resolve_share_{resolve}"] = float(
+            rows["lmi_resolves"].sum() / (D * args.steps * len(st.channels)))
+        res[f"lmi_budget_hit_share_{resolve}"] = float(
+            rows["lmi_budget_hits"].sum() / max(1, rows["lmi_resolves"].sum()))
+        res[f"lmi_fallback_share_{resolve}"] = float(
+            rows["lmi_fallback_steps"].sum() / (D * args.steps * len(st.channels)))
+        res[f"uncertified_applied_{resolve}"] = int(rows["lmi_uncertified_applied"].sum())
         res[f"agreement_{resolve}"] = {
             k: float(max(abs((rows.loc[i, k] or 0) - (ref[i][k] or 0)) for i in range(R)))
             for k in METRICS}
-    res["compile_s"] = res["compile_s_every_step"]
+    res["compile_s"] = max(res[f"compile_s_{m}"] for m in modes)
 
     # Memory of the full-size program (summary rows only), from XLA's analysis.
     stm = _short(study.load(args.study), args.memory_steps)
@@ -115,13 +130,15 @@ def main(argv=None):
                                     "temp": ma.temp_size_in_bytes / 2**20}
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     res["lmi_iterations"] = st.lmi.iterations
-    # the issue's targets on a 2-core CPU, and whether this run met them (a fact, not a
+    res["lmi_iterations_per_step"] = st.lmi.iterations_per_step
+    res["lmi_gap_target"] = st.lmi.gap_target
+    # issue 8's targets on a 2-core CPU, and whether this run met them (a fact, not a
     # pass/fail of the script: the figures are reported either way)
-    targets = {"ratio_every_step": (">=", 300.0), "ratio_cached": (">=", 3000.0),
-               "compile_s": ("<=", 60.0)}
+    targets = {"ratio_tracking": (">=", 300.0), "ratio_every_step": (">=", 50.0),
+               "ratio_cached": (">=", 100.0), "compile_s": ("<=", 60.0)}
     res["targets"] = {k: {"target": f"{op} {v:g}", "value": res[k],
                           "met": bool(res[k] >= v if op == ">=" else res[k] <= v)}
-                      for k, (op, v) in targets.items()}
+                      for k, (op, v) in targets.items() if k in res}
     if "memory_program_mb" in res:
         res["targets"]["memory_program_mb"] = {
             "target": "< 4096 (4,096 draws x 2,000 steps)",

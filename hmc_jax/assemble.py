@@ -16,6 +16,7 @@ import numpy as np
 from . import charmodel, engine, gray_id, noise
 from .lmi import _jax_api as lmi_jax
 from .lmi._jax_ipm import IPMConfig
+from .lmi._jax_track import TrackConfig
 from .simulate import channel_settings, plant_params
 from .study import Study
 from .units import DEG
@@ -53,7 +54,10 @@ def engine_config(study: Study, *, resolve: str | None = None, theta_tol: float 
         compensate=m.compensate, trim=m.trim,
         resolve=study.lmi.resolve if resolve is None else resolve,
         theta_tol=study.lmi.theta_tol if theta_tol is None else theta_tol,
-        solver=solver, record=record)
+        solver=solver, record=record,
+        track=TrackConfig(iterations=study.lmi.iterations_per_step,
+                          gap_target=study.lmi.gap_target, margin=solver.ipm.margin,
+                          x_floor=solver.x_floor, unroll=solver.ipm.unroll))
 
 
 def controls(study: Study) -> engine.Controls:

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 
 from . import charmodel, compensation, gray_id, noise, plant, tracking
 from .lmi import _jax_api as lmi_jax
+from .lmi import _jax_track as lmi_track
 from .lmi._jax_problem import problem_from_arrays
 from .params import PlantParams
 
@@ -65,11 +66,12 @@ class EngineConfig(NamedTuple):
     output_bounds: bool
     compensate: bool
     trim: bool
-    resolve: str                      # "every_step" | "cached"
+    resolve: str                      # "every_step" | "cached" | "tracking"
     theta_tol: float
     solver: lmi_jax.JaxConfig
     record: bool = False              # also return per-step trajectories
-    cache_capacity: int = 0           # cached: instances per solve slice (0: automatic)
+    cache_capacity: int = 0           # cached/tracking: instances per solve slice (0: auto)
+    track: lmi_track.TrackConfig = lmi_track.TrackConfig()  # tracking: the Newton steps
 
 
 class Controls(NamedTuple):
@@ -117,6 +119,7 @@ class Channels(NamedTuple):
     certified_once: jnp.ndarray       # (C,) bool: K and ``cache`` hold a certified solution
     cache: Cached
     warm: lmi_jax.WarmStart           # solver warm start (C, ...)
+    track: lmi_track.TrackState | None  # tracking: the carried iterate (C, ...); else None
 
 
 class Acc(NamedTuple):
@@ -129,7 +132,9 @@ class Acc(NamedTuple):
     saturated: jnp.ndarray            # ()
     fallback: jnp.ndarray             # (C,)
     uncertified: jnp.ndarray          # (C,)
-    resolves: jnp.ndarray             # (C,)
+    resolves: jnp.ndarray             # (C,) solves to convergence (tracking: re-solves)
+    budget_hits: jnp.ndarray          # (C,) solves not converged within their budget
+    uncertified_applied: jnp.ndarray  # (C,) steps whose applied gain was never certified
     finite: jnp.ndarray               # () bool
     diverged: jnp.ndarray             # () bool
 
@@ -207,11 +212,15 @@ def init(cfg: EngineConfig, ctl: Controls, draw: Draw) -> Carry:
         cache=Cached(theta=ctl.prior.mean, Q=jnp.broadcast_to(jnp.eye(3), (C, 3, 3)),
                      Y=jnp.zeros((C, 1, 3)), a=jnp.ones(C), X0=jnp.zeros((C, 1, 1))),
         warm=jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (C,) + v.shape),
-                                    _warm_init(cfg, ctl)))
+                                    _warm_init(cfg, ctl)),
+        track=(jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (C,) + v.shape),
+                                      lmi_track.init(_dummy_problem(cfg, ctl), cfg.track))
+               if cfg.resolve == "tracking" else None))
     acc = Acc(err_after=jnp.zeros(3), max_abs_angle=jnp.abs(_angles(cfg, xp)),
               max_abs_delta=jnp.zeros(3), max_abs_rate=jnp.zeros(3),
               saturated=jnp.zeros((), jnp.int32), fallback=jnp.zeros(C, jnp.int32),
               uncertified=jnp.zeros(C, jnp.int32), resolves=jnp.zeros(C, jnp.int32),
+              budget_hits=jnp.zeros(C, jnp.int32), uncertified_applied=jnp.zeros(C, jnp.int32),
               finite=jnp.asarray(True), diverged=jnp.asarray(False))
     return Carry(plant=xp, ch=ch, acc=acc, y_meas=y_meas, y_id=y_id)
 
@@ -253,7 +262,7 @@ def _pre(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, k) -> _Pre:
     A, B, _ = tracking.augmented_system(theta[:, 0], theta[:, 1], theta[:, 2], cfg.dt)
     ymax = jax.vmap(tracking.constraint_bounds)(ctl.angle_max, ctl.rate_max, ycmd)
     skip_bound = (umax <= 0.0) if cfg.input_bound else jnp.zeros_like(y, bool)
-    if cfg.resolve == "every_step":
+    if cfg.resolve in ("every_step", "tracking"):
         need = ~skip_bound
     else:
         # only f1, f2, g enter the LMI (A, B); m1, m2, Δ act through uc and umax, which
@@ -277,6 +286,9 @@ class _Sol(NamedTuple):
     X0: jnp.ndarray         # (1, 1)
     certified: jnp.ndarray  # () bool
     warm: lmi_jax.WarmStart
+    track: lmi_track.TrackState | None = None
+    resolved: jnp.ndarray | None = None   # () bool: a solve to convergence ran (tracking)
+    budget_hit: jnp.ndarray | None = None  # () bool: that solve did not converge in budget
 
 
 def _problem(cfg: EngineConfig, ctl: Controls, A, B, x, umax, ymax):
@@ -292,17 +304,22 @@ def _problem(cfg: EngineConfig, ctl: Controls, A, B, x, umax, ymax):
         ymax=ymax if cfg.output_bounds else None)
 
 
-def _warm_init(cfg: EngineConfig, ctl: Controls):
+def _dummy_problem(cfg: EngineConfig, ctl: Controls):
+    """A problem of the study's structure (its shapes only are used)."""
     z3 = jnp.zeros(3)
-    prob = _problem(cfg, ctl, jnp.eye(3), z3[:, None], z3, jnp.ones(()), jnp.ones(2))
-    return lmi_jax.warm_init(prob)
+    return _problem(cfg, ctl, jnp.eye(3), z3[:, None], z3, jnp.ones(()), jnp.ones(2))
+
+
+def _warm_init(cfg: EngineConfig, ctl: Controls):
+    return lmi_jax.warm_init(_dummy_problem(cfg, ctl))
 
 
 def _solve_one(cfg: EngineConfig, ctl: Controls, A, B, x, umax, ymax, warm) -> _Sol:
     """One channel's LMI solve at one step (one instance: vmap it)."""
     res, w_next = lmi_jax.solve(_problem(cfg, ctl, A, B, x, umax, ymax), warm, cfg.solver)
     return _Sol(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
-                certified=res.status == lmi_jax.CERTIFIED_CODE, warm=w_next)
+                certified=res.status == lmi_jax.CERTIFIED_CODE, warm=w_next,
+                budget_hit=~res.converged)
 
 
 def _solve_batch(cfg: EngineConfig, ctl: Controls, pre: _Pre, warm):
@@ -317,13 +334,50 @@ def _capacity(cfg: EngineConfig, total: int) -> int:
     return max(1, min(total, -(-total // 16)))  # a sixteenth of the batch, rounded up
 
 
-def _solve_needed(cfg: EngineConfig, ctl: Controls, pre: _Pre, warm):
+def _track_batch(cfg: EngineConfig, ctl: Controls, pre: _Pre, ch: Channels):
+    """``tracking``: the carried iterate of every (draw, channel) takes
+    ``cfg.track.iterations`` Newton steps on this step's data (``lmi._jax_track``).
+    Where the result is not certified for this step's LMIs, its last Newton step was
+    short (``TrackConfig.min_step``: the data moved farther than one step follows), or
+    the iterate is not valid (the first step, a numerical failure), that pair is solved to convergence in
+    the same step instead (warm-started from the carried iterate; gathered into slices
+    as under ``cached``, so the cost follows the number of such pairs) and the iterate
+    restarts from that solve. Those re-solves are counted (``resolves``)."""
+    def one(A, B, x, umax, ymax, state):
+        res, nxt = lmi_track.step(_problem(cfg, ctl, A, B, x, umax, ymax), state, cfg.track)
+        return _Sol(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
+                    certified=res.certified & res.on_path, warm=None, track=nxt,
+                    resolved=jnp.asarray(False), budget_hit=jnp.asarray(False))
+
+    def restart(A, B, x, umax, ymax, warm):  # a converged solve, and the iterate it gives
+        sol = _solve_one(cfg, ctl, A, B, x, umax, ymax, warm)
+        st = lmi_track.from_warm(_problem(cfg, ctl, A, B, x, umax, ymax), sol.warm, cfg.track)
+        return sol._replace(track=st._replace(valid=st.valid & sol.certified))
+
+    tr = jax.vmap(jax.vmap(one))(pre.A, pre.B, pre.x, pre.umax, pre.ymax, ch.track)
+    need_full = pre.need & ~(ch.track.valid & tr.certified)
+    t = ch.track  # warm start of a re-solve: the carried iterate, else the last solve's
+    from_track = lmi_jax.WarmStart(Q=t.Q, Y=t.Y, a=t.a, X0=t.X0, Z=t.Z, s=t.s, valid=t.valid)
+    warm = jax.vmap(_where_channel)(t.valid, from_track, ch.warm)
+    full = _solve_needed(cfg, ctl, pre._replace(need=need_full), warm, restart)
+    pick = lambda a, b: jax.vmap(_where_channel)(need_full, a, b)  # noqa: E731
+    return _Sol(K=pick(full.K, tr.K), Q=pick(full.Q, tr.Q), Y=pick(full.Y, tr.Y),
+                a=pick(full.a, tr.a), X0=pick(full.X0, tr.X0),
+                certified=pick(full.certified, tr.certified),
+                warm=jax.vmap(_where_channel)(need_full, full.warm, ch.warm),
+                track=pick(full.track, tr.track), resolved=need_full,
+                budget_hit=need_full & full.budget_hit)
+
+
+def _solve_needed(cfg: EngineConfig, ctl: Controls, pre: _Pre, warm, one=None):
     """The solves of the (draw, channel) pairs with ``pre.need`` only (``cached``).
 
     The pairs are flattened, the needed ones moved to the front (a stable argsort), and
     solved ``cap`` at a time in a ``lax.while_loop`` running ``⌈count/cap⌉`` slices;
     results are scattered back (out-of-range indices dropped). Pairs not solved get
     zeros with ``certified = False`` (``_post`` ignores them: ``solved`` is False).
+    ``one(A, B, x, umax, ymax, warm) -> _Sol``: the solve of one pair (default
+    :func:`_solve_one`).
     """
     D, C = pre.need.shape
     total = D * C
@@ -337,7 +391,8 @@ def _solve_needed(cfg: EngineConfig, ctl: Controls, pre: _Pre, warm):
     order = jnp.argsort(~need, stable=True)
     order = jnp.concatenate([order, jnp.full(n_slices * cap - total, total, order.dtype)])
 
-    one = lambda *a: _solve_one(cfg, ctl, *a)  # noqa: E731
+    if one is None:
+        one = lambda *a: _solve_one(cfg, ctl, *a)  # noqa: E731
     shapes = jax.eval_shape(jax.vmap(one), *inputs)
     out0 = jax.tree_util.tree_map(lambda sd: jnp.zeros(sd.shape, sd.dtype), shapes)
 
@@ -391,7 +446,8 @@ def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol
         window=window, e=tracking.integrate_error(ch.e, y, ycmd, cfg.dt), y_prev=y,
         theta=pre.theta, K=K, certified_once=ch.certified_once | cert,
         cache=_where_channel(cert, Cached(pre.theta, sol.Q, sol.Y, sol.a, sol.X0), ch.cache),
-        warm=_where_channel(solved, sol.warm, ch.warm))
+        warm=_where_channel(solved, sol.warm, ch.warm),
+        track=None if ch.track is None else _where_channel(solved, sol.track, ch.track))
 
     ang, rate = _angles(cfg, c.plant), _rates(cfg, c.plant)
     after = k >= cfg.settle_step
@@ -403,7 +459,11 @@ def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol
         max_abs_rate=jnp.maximum(acc.max_abs_rate, jnp.abs(rate)),
         saturated=acc.saturated + jnp.any(jnp.abs(delta_cmd) > ctl.delta_max),
         fallback=acc.fallback + fallback, uncertified=acc.uncertified + uncert,
-        resolves=acc.resolves + solved,
+        resolves=acc.resolves + (solved if sol.resolved is None else solved & sol.resolved),
+        budget_hits=acc.budget_hits + (solved & sol.budget_hit),
+        # K is this step's certified gain or the last certified one; before the first
+        # certificate it is the initial zero gain: that, and only that, is uncertified
+        uncertified_applied=acc.uncertified_applied + ~(cert | ch.certified_once),
         finite=acc.finite & jnp.all(jnp.isfinite(xp_next)),
         diverged=acc.diverged | jnp.any(jnp.abs(_angles(cfg, xp_next)) > _DIVERGED_RAD))
     # A non-finite plant state would poison the rest of the scan: freeze it (recorded).
@@ -412,7 +472,9 @@ def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol
     if cfg.record:
         rec = dict(t_s=t, angles=ang, rates=rate, delta_cmd=delta_cmd, delta=delta,
                    theta=pre.theta, truth=_truth(cfg, draw, c.plant), uc=pre.uc, K=K,
-                   certified=cert, solved=solved)
+                   certified=cert, solved=solved,
+                   a=jnp.where(cert, sol.a, jnp.nan), x=pre.x, umax=pre.umax,
+                   resolved=solved if sol.resolved is None else solved & sol.resolved)
     return Carry(xp_next, ch_n, acc_n, y_meas_n, y_id_n), rec
 
 
@@ -422,6 +484,8 @@ def step(cfg: EngineConfig, ctl: Controls, draws: Draw, carry: Carry, k):
 
     if cfg.resolve == "cached":
         sol = _solve_needed(cfg, ctl, pre, carry.ch.warm)
+    elif cfg.resolve == "tracking":
+        sol = _track_batch(cfg, ctl, pre, carry.ch)
     else:
         sol = _solve_batch(cfg, ctl, pre, carry.ch.warm)
     return jax.vmap(lambda d, c, p, s: _post(cfg, ctl, d, c, p, s, k))(draws, carry, pre, sol)

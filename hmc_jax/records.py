@@ -45,10 +45,13 @@ def outcome_rows(out: engine.Outcome, study: Study, draws: np.ndarray) -> pd.Dat
         r["lmi_fallback_steps"] = int(np.sum(acc.fallback[i]))
         r["lmi_uncertified_steps"] = int(np.sum(acc.uncertified[i]))
         r["lmi_resolves"] = int(np.sum(acc.resolves[i]))
+        r["lmi_budget_hits"] = int(np.sum(acc.budget_hits[i]))
+        r["lmi_uncertified_applied"] = int(np.sum(acc.uncertified_applied[i]))
         for c, ch in enumerate(chans):
             r[f"{ch}_fallback_steps"] = int(acc.fallback[i][c])
             r[f"{ch}_uncertified_steps"] = int(acc.uncertified[i][c])
             r[f"{ch}_resolves"] = int(acc.resolves[i][c])
+            r[f"{ch}_budget_hits"] = int(acc.budget_hits[i][c])
             for p, name in enumerate(("f1", "f2", "g", "m1", "m2", "delta")):
                 r[f"{ch}_{name}_hat"] = float(out.theta[i][c][p])
             for p, name in enumerate(("f1", "f2", "g")):

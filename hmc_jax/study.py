@@ -234,15 +234,24 @@ class CampaignSection:
 class LMISection:
     """When the batched engine re-solves the LMI."""
 
-    resolve: str = spec("every_step", choices=("every_step", "cached"),
+    resolve: str = spec("every_step", choices=("every_step", "cached", "tracking"),
                         doc="'every_step': solve at every control step (the paper); 'cached': "
-                            "keep the last certified solution while theta stays within theta_tol")
+                            "keep the last certified solution while theta stays within "
+                            "theta_tol; 'tracking': carry the interior-point iterate across "
+                            "steps and take iterations_per_step Newton steps on each new "
+                            "step's data (path-following, docs/engine.md)")
     theta_tol: float = spec(1e-3, lo=0.0, hi=1.0, doc="relative tolerance on the identified "
                                                       "theta for re-using a cached LMI solution")
     iterations: int = spec(16, lo=1, hi=100, doc="interior-point iterations per solve of the "
                                                 "batched engine (warm-started each step; a "
                                                 "step that ends uncertified keeps the last "
                                                 "certified gain and is counted)")
+    iterations_per_step: int = spec(1, lo=1, hi=20, doc="'tracking': Newton steps per control "
+                                                       "step on that step's LMI data")
+    gap_target: float = spec(1e-3, lo=0.0, hi=1.0, lo_open=True, hi_open=True,
+                             doc="'tracking': relative duality gap (tr SZ / a) the carried "
+                                 "iterate is held at, so that it stays inside the feasible set "
+                                 "when the data move")
 
 
 #: Distributions of a dispersed parameter and the keys each one takes.

@@ -1,0 +1,255 @@
+"""Path-following across control steps: the LMI step as a real-time iteration.
+
+The closed loop solves, at every control period ``k``, the LMI problem
+
+    minimise ã   subject to   F_i(v; d_k) ⪰ 0     (i = h2, dissipation, input, output)
+
+whose data ``d_k = (x(k), θ̂(k), umax(k))`` move little from one 0.01 s step to the
+next. Instead of solving each step to convergence (``every_step``), the primal-dual
+iterate ``(v, S, Z)`` of the previous step is carried over and ``iterations`` Newton
+steps are taken on the *new* step's data (the real-time iteration of nonlinear MPC,
+Diehl, Bock & Schlöder 2005; acados' ``SQP_RTI``). A change of data shows up as the
+residuals ``R_p = F(v; d_k) − S`` and ``R_d = c − 𝒜*_k(Z)``, which the infeasible-start
+Newton step removes (``_jax_ipm``'s HKM equations).
+
+**Fixed barrier parameter.** Each step targets the point of the central path whose
+relative duality gap is ``gap_target``:
+
+    S Z = μ_t I,     μ_t = gap_target · ã / ν      (ν = Σ_i k_i)
+
+so ``Σ tr(SZ) = gap_target·ã``: the iterate stays a fixed relative distance inside the
+feasible set, which is what lets it remain strictly feasible when the data move
+(a converged iterate sits on the boundary, where the next step's data push it out).
+No predictor is needed: σμ is fixed, so one iteration is one Schur complement, one
+solve (with refinement) and two step lengths. The price is sub-optimality: ``ã``
+exceeds the optimum by about ``gap_target·ã`` when the iterate is centred
+(``benchmarks/tracking_fidelity.py`` measures ``a_tracking / a_converged``).
+
+**Certificate.** The gain ``K = ỸQ̃⁻¹`` of the iterate is usable only if ``v`` strictly
+satisfies every LMI of *this* step's data: the Cholesky pivots of ``F_i(v) + margin·I``
+(i.e. without the margin of the solver's basis) are all positive and everything is
+finite (Sylvester's criterion: exactly positive definiteness). Otherwise the engine
+keeps the last certified gain (Theorem 2) and counts the step. A full primal step
+(``α_p = 1``) gives ``F(v) = S ≻ 0``: certified by construction.
+
+**State.** The primal point is carried in the caller's units (as ``WarmStart``), so it
+survives a change of the state scale ``s`` and of ``umax``; ``S`` and ``Z`` are carried in
+the normalised coordinates of scale ``s`` and mapped by the congruence of a scale change
+(``T = diag(t)``, ``t = ρ = s_old/s_new`` on the rows whose diagonal depends on ``v``):
+``S' = T S T`` and ``Z' = ρ² T⁻¹ Z T⁻¹`` (then ``F'(v') − S' = T(F(v) − S)T``).
+An iterate whose factorisations fail or that becomes non-finite is marked invalid; the
+engine then re-solves that channel to convergence (``solve``) and restarts from there.
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import _jax_ipm as ipm
+from ._jax_api import WarmStart, _normalised_point
+from ._jax_linalg import cholesky, is_pd, spd_solve, tril_inverse
+from ._jax_problem import (JaxProblem, affine_blocks, barrier_parameter, evaluate,
+                           structure, unpack, normalise)
+from ._scaling import X_FLOOR
+
+
+class TrackConfig(NamedTuple):
+    """Static settings of the path-following step (hashable).
+
+    Attributes:
+        iterations: Newton steps per control step.
+        gap_target: relative duality gap ``Σ tr(SZ)/ã`` each step aims at.
+        step_frac: fraction of the step to the boundary of ``S ≻ 0`` (``Z ≻ 0``) taken.
+        bisect: bisection steps of the step-length search (``_jax_ipm._max_step``).
+        margin: each LMI is imposed as ``F ⪰ margin·I`` in the solver (as in ``solve``);
+            the certificate tests ``F ≻ 0`` itself.
+        x_floor: floor on the state scale ``s``.
+        unroll: the small factorisations as Python loops over the static size.
+        recentre: Newton steps on the same data after a restart (``from_warm``): a
+            solve's kept iterate is primal feasible but may sit far below the gap
+            target, close to the boundary, where the next step's data push it out.
+        min_step: the iterate is *on the path* when the primal and dual step lengths
+            of its last Newton step are both at least this: the step reached (most of)
+            its target. A shorter step means the data moved farther than one Newton
+            step can follow (the opening transient); the engine then re-solves.
+    """
+
+    iterations: int = 1
+    gap_target: float = 1e-3
+    step_frac: float = 0.95
+    bisect: int = 3
+    margin: float = 1e-7
+    x_floor: float = X_FLOOR
+    unroll: bool = True
+    recentre: int = 4
+    min_step: float = 0.5
+
+
+class TrackState(NamedTuple):
+    """The carried iterate of one channel (a PyTree; batch axes lead every field)."""
+
+    Q: Any  # (n, n) caller's units
+    Y: Any  # (m, n)
+    a: Any  # ()
+    X0: Any  # (m, m) Kothare's X₀; zeros without an input bound
+    S: Any  # tuple over LMI groups of (nb, k, k), normalised at scale s
+    Z: Any  # tuple over LMI groups of (nb, k, k), normalised at scale s
+    s: Any  # () state scale of S, Z
+    valid: Any  # () bool; False: the engine re-solves to convergence first
+
+
+class TrackResult(NamedTuple):
+    """One path-following step in the caller's units (batch axes lead every field)."""
+
+    K: Any  # (m, n) gain of the iterate (use it only if ``certified``)
+    Q: Any  # (n, n)
+    Y: Any  # (m, n)
+    a: Any  # () bound a of the iterate
+    X0: Any  # (m, m)
+    certified: Any  # () bool: every LMI of this step strictly satisfied at the iterate
+    rel_gap: Any  # () Σ tr(SZ)/ã after the step
+    rel_p: Any  # () ‖F(v) − S‖_F/(1 + ‖F₀‖_F) after the step (0 after a full step)
+    healthy: Any  # () bool: factorisations succeeded and everything is finite
+    steps: Any  # (2,) the last primal and dual step lengths (diagnostics)
+    on_path: Any  # () bool: healthy and both last step lengths ≥ ``min_step``
+
+
+def _dep_scale(groups, rho):
+    """Per group the congruence scale ``t`` (nb, k) of a state-scale change ``ρ``."""
+    out = []
+    for g in groups:
+        dep = jnp.any(jnp.diagonal(g.Fz, axis1=-2, axis2=-1) != 0.0, axis=0)
+        out.append(jnp.where(dep, rho, 1.0))
+    return out
+
+
+def _x0(st, problem, X):
+    """Normalised ``X̃ = diag(1/umax) X₀ diag(1/umax)`` → ``X₀``."""
+    if not st.has_umax:
+        return jnp.zeros((st.m, st.m))
+    return problem.umax[:, None] * X * problem.umax[None, :]
+
+
+def _group_shapes(st, data, margin):
+    groups, _ = affine_blocks(st, data, margin)
+    return [g.F0.shape for g in groups]
+
+
+def init(problem: JaxProblem, config: TrackConfig = TrackConfig()) -> TrackState:
+    """An invalid (empty) state for problems shaped like ``problem`` (one instance)."""
+    st = structure(problem)
+    data, _, _ = normalise(problem, config.x_floor)
+    shapes = _group_shapes(st, data, config.margin)
+    f = jnp.float64
+    eye = tuple(jnp.broadcast_to(jnp.eye(sh[-1], dtype=f), sh) for sh in shapes)
+    return TrackState(Q=jnp.zeros((st.n, st.n), f), Y=jnp.zeros((st.m, st.n), f),
+                      a=jnp.zeros((), f), X0=jnp.zeros((st.m, st.m), f), S=eye, Z=eye,
+                      s=jnp.ones((), f), valid=jnp.asarray(False))
+
+
+def from_warm(problem: JaxProblem, warm: WarmStart,
+              config: TrackConfig = TrackConfig()) -> TrackState:
+    """The state at a converged solve's kept iterate (``solve``'s ``warm_next``).
+
+    ``S = F(v)`` at this step's data (the kept iterate is primal feasible, so ``S ≻ 0``);
+    ``Z`` the solve's dual blocks mapped to this step's scale. Valid only if ``S`` and
+    ``Z`` factor and everything is finite.
+    """
+    st = structure(problem)
+    data, s, w = normalise(problem, config.x_floor)
+    groups, _ = affine_blocks(st, data, config.margin)
+    v = _normalised_point(st, problem, warm.Q, warm.Y, warm.a, warm.X0, s, w)
+    S = evaluate(groups, v)
+    rho = jnp.where(warm.s > 0, warm.s, s) / s
+    Z = tuple(rho**2 * Zi / (t[..., :, None] * t[..., None, :])
+              for Zi, t in zip(warm.Z, _dep_scale(groups, rho)))
+    ok = warm.valid & jnp.all(jnp.isfinite(v))
+    for X in S + Z:
+        ok = ok & jnp.all(is_pd(jnp.where(jnp.isfinite(X), X, -1.0), config.unroll))
+    v, S, Z, ok, _ = _iterate(groups, v, S, Z, ok, config.recentre, st.a_index, config)
+    Qn, Yn, an, Xn = unpack(st, v)
+    return TrackState(Q=s**2 * Qn, Y=s**2 * Yn, a=w**2 * s**2 * an, X0=_x0(st, problem, Xn),
+                      S=S, Z=Z, s=s, valid=ok)
+
+
+def _newton(groups, v, S, Z, nu: int, a_index: int, config: TrackConfig):
+    """One HKM Newton step towards ``S Z = μ_t I`` on this step's data."""
+    u = config.unroll
+    c = ipm._e(v.shape[0], a_index, v.dtype)
+    Rp = tuple(Fi - Si for Fi, Si in zip(ipm._ev(groups, v), S))
+    fac, okS = ipm._inv_factors(S, u)
+    LiS = [f[0] for f in fac]
+    Sinv = [f[1] for f in fac]
+    LZ = [cholesky(Zi, u) for Zi in Z]
+    okZ = jnp.all(jnp.stack([jnp.all(o) for _, o in LZ]))
+    LiZ = [tril_inverse(L, u) for L, _ in LZ]
+    solve, okM = ipm._chol_solver(ipm._schur(groups, Sinv, Z), u)
+    mu_t = config.gap_target * jnp.abs(v[a_index]) / nu
+    rhs = (mu_t * ipm._adj(groups, Sinv) - c
+           - ipm._adj(groups, tuple(Si @ R @ Zi for Si, R, Zi in zip(Sinv, Rp, Z))))
+    dv = solve(rhs)
+    dS = tuple(A + R for A, R in zip(ipm._lin(groups, dv), Rp))
+    dZ = tuple(ipm._sym(mu_t * Si - Zi - Si @ dSi @ Zi) for Si, Zi, dSi in zip(Sinv, Z, dS))
+    ap = ipm._max_step(LiS, dS, config.step_frac, config.bisect, u)
+    ad = ipm._max_step(LiZ, dZ, config.step_frac, config.bisect, u)
+    healthy = okS & okZ & okM & jnp.all(jnp.isfinite(dv)) & jnp.isfinite(ap) & jnp.isfinite(ad)
+    ap = jnp.where(healthy, ap, 0.0)
+    ad = jnp.where(healthy, ad, 0.0)
+    v = v + ap * dv
+    S = tuple(Si + ap * d for Si, d in zip(S, dS))
+    Z = tuple(ipm._sym(Zi + ad * d) for Zi, d in zip(Z, dZ))
+    return v, S, Z, healthy, jnp.stack([ap, ad])
+
+
+def _iterate(groups, v, S, Z, healthy, count: int, a_index: int, config: TrackConfig):
+    """``count`` Newton steps in a ``lax.fori_loop`` (one copy of the step in the graph)."""
+    nu = barrier_parameter(groups)
+
+    def body(_, c):
+        v, S, Z, ok, _ = c
+        v, S, Z, ok_i, steps = _newton(groups, v, S, Z, nu, a_index, config)
+        return v, S, Z, ok & ok_i, steps
+
+    init = (v, S, Z, healthy, jnp.zeros(2, v.dtype))
+    return jax.lax.fori_loop(0, count, body, init) if count > 0 else init
+
+
+def step(problem: JaxProblem, state: TrackState, config: TrackConfig = TrackConfig()):
+    """``config.iterations`` Newton steps on ``problem`` from ``state``; pure, jittable.
+
+    Returns ``(result, next_state)``. ``next_state.valid`` is False when a step was not
+    healthy (a factorisation failed or a value became non-finite): the iterate is then
+    not moved, and the caller re-solves from scratch.
+    """
+    st = structure(problem)
+    data, s, w = normalise(problem, config.x_floor)
+    groups, _ = affine_blocks(st, data, config.margin)
+    v = _normalised_point(st, problem, state.Q, state.Y, state.a, state.X0, s, w)
+    rho = state.s / s
+    ts = _dep_scale(groups, rho)
+    S = tuple(t[..., :, None] * Si * t[..., None, :] for Si, t in zip(state.S, ts))
+    Z = tuple(rho**2 * Zi / (t[..., :, None] * t[..., None, :]) for Zi, t in zip(state.Z, ts))
+    healthy = state.valid & jnp.all(jnp.isfinite(v))
+    v, S, Z, healthy, steps = _iterate(groups, v, S, Z, healthy, config.iterations,
+                                       st.a_index, config)
+
+    F = evaluate(groups, v)
+    certified = healthy
+    for Fi in F:  # F_i(v) + margin·I: the LMI itself, without the solver's margin
+        eye = jnp.eye(Fi.shape[-1], dtype=Fi.dtype)
+        certified = certified & jnp.all(is_pd(Fi + config.margin * eye, config.unroll))
+    Qn, Yn, an, Xn = unpack(st, v)
+    K, okK = spd_solve(Qn, Yn, config.unroll)
+    certified = certified & okK & jnp.all(jnp.isfinite(K))
+    gap = ipm._tr(S, Z)
+    f0 = jnp.sqrt(sum(jnp.sum(g.F0 ** 2) for g in groups))
+    rel_p = jnp.sqrt(sum(jnp.sum((Fi - Si) ** 2) for Fi, Si in zip(F, S))) / (1.0 + f0)
+    Q, Y, a, X0 = s**2 * Qn, s**2 * Yn, w**2 * s**2 * an, _x0(st, problem, Xn)
+    nxt = TrackState(Q=Q, Y=Y, a=a, X0=X0, S=S, Z=Z, s=s, valid=healthy)
+    res = TrackResult(K=K, Q=Q, Y=Y, a=a, X0=X0, certified=certified,
+                      rel_gap=gap / jnp.maximum(jnp.abs(an), 1e-300), rel_p=rel_p,
+                      healthy=healthy, steps=steps,
+                      on_path=healthy & (jnp.min(steps) >= config.min_step))
+    return res, nxt
