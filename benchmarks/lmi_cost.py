@@ -9,6 +9,18 @@ a separately jitted, vmapped program over all instances (the time of a piece inc
 the pieces above it, so the differences are the costs): ``blocks`` (normalise and the
 affine basis of every LMI), ``init`` (+ the warm start), ``step`` (+ one interior-point
 iteration), and ``cert`` (blocks + the eigenvalue certificate), then the full warm solve.
+
+The path-following step of ``resolve = "tracking"`` (``lmi._jax_track``), from the
+tracking state of the converged solve, on the next closed-loop state: ``track_step``
+(the whole step: blocks, one fixed-gap Newton step, the pivot certificate, the gain),
+and its pieces on the same data: ``newton`` (one Newton step), ``inv_factors`` (the
+Cholesky factors and inverses of every S block), ``schur`` (+ the Schur complement),
+``step_length`` (+ one step-length search), ``pivot_cert`` (Cholesky pivots of every LMI
+at the point, from its affine basis: the certificate decision) against ``jacobi_cert``
+(Jacobi eigenvalues of the same matrices).
+``identifier``: ``benchmarks/identifier_cost.py`` (three channels, per draw-step).
+Wall times on a shared 2-core CPU are noisy (±30 % between identical runs here): each
+piece is the best of ``--repeats`` runs.
 """
 from __future__ import annotations
 
@@ -26,15 +38,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import hmc_jax  # noqa: F401,E402  (float64)
 from crossval_lmi import WU, WX, draw, kw_of, next_state  # noqa: E402
-from hmc_jax.lmi import _jax_api as api, _jax_ipm as ipm  # noqa: E402
-from hmc_jax.lmi._jax_problem import (affine_blocks, barrier_parameter, normalise,  # noqa: E402
-                                      problem_from_arrays, structure)
+from hmc_jax.lmi import _jax_api as api, _jax_ipm as ipm, _jax_track as trk  # noqa: E402
+from hmc_jax.lmi import _jax_linalg as la  # noqa: E402
+from hmc_jax.lmi._jax_problem import (affine_blocks, barrier_parameter, evaluate,  # noqa: E402
+                                      normalise, problem_from_arrays, structure)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=3072)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
     inst = draw(args.n, seed=0, infeasible_frac=0.0)
     cfg = api.JaxConfig(ipm=ipm.IPMConfig(max_iter=16, cold_iter=30, unroll=True))
@@ -52,12 +66,15 @@ def main(argv=None):
     nxt = next_state(inst, np.asarray(res.K), np.random.default_rng(1))
     a2 = args_of(nxt)
 
-    def timeit(f):
-        jax.block_until_ready(f(*a2, W1))
-        t = time.perf_counter()
-        for _ in range(3):
-            jax.block_until_ready(f(*a2, W1))
-        return (time.perf_counter() - t) / 3 / args.n * 1e6
+    def timeit(f, *a):
+        a = a or (*a2, W1)
+        jax.block_until_ready(f(*a))
+        best = float("inf")
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(f(*a))
+            best = min(best, time.perf_counter() - t)
+        return best / args.n * 1e6
 
     def piece(which, A, B, x, u, y, w):
         p = prob(A, B, x, u, y)
@@ -84,6 +101,52 @@ def main(argv=None):
     out["us_per_instance_full_warm_solve"] = timeit(solve)
     resw, _ = solve(*a2, W1)
     out["warm_iterations_mean"] = float(np.mean(np.asarray(resw.iterations)))
+
+    # the path-following step and its pieces
+    tc = trk.TrackConfig(margin=cfg.ipm.margin, unroll=True)
+    T1 = jax.jit(jax.vmap(lambda A, B, x, u, y, w: trk.from_warm(prob(A, B, x, u, y), w, tc)))(
+        *args_of(inst), W1)
+    V = jax.vmap
+    out["us_per_instance_track_step"] = timeit(jax.jit(V(
+        lambda A, B, x, u, y, t: trk.step(prob(A, B, x, u, y), t, tc))), *a2, T1)
+
+    def point(A, B, x, u, y, t):
+        p = prob(A, B, x, u, y)
+        st = structure(p)
+        data, s, wt = normalise(p)
+        groups, _ = affine_blocks(st, data, tc.margin)
+        return groups, api._normalised_point(st, p, t.Q, t.Y, t.a, t.X0, s, wt), st, data
+
+    G, v = jax.jit(V(lambda *a: point(*a)[:2]))(*a2, T1)
+    S, Z = T1.S, T1.Z
+    nu, ai = barrier_parameter(jax.tree_util.tree_map(lambda x: x[0], G)), 9
+    u = tc.unroll
+    out["us_per_instance_newton"] = timeit(jax.jit(V(
+        lambda g, v, S, Z: trk._newton(g, v, S, Z, nu, ai, tc))), G, v, S, Z)
+    out["us_per_instance_inv_factors"] = timeit(jax.jit(V(
+        lambda S: ipm._inv_factors(S, u))), S)
+    out["us_per_instance_schur"] = timeit(jax.jit(V(
+        lambda g, S, Z: ipm._schur(g, [f[1] for f in ipm._inv_factors(S, u)[0]], Z))), G, S, Z)
+    out["us_per_instance_step_length"] = timeit(jax.jit(V(
+        lambda S, Z: ipm._max_step([f[0] for f in ipm._inv_factors(S, u)[0]], Z,
+                                   tc.step_frac, tc.bisect, u))), S, Z)
+    out["us_per_instance_pivot_cert"] = timeit(jax.jit(V(
+        lambda g, v: [la.is_pd(F + tc.margin * jnp.eye(F.shape[-1]), u)
+                      for F in evaluate(g, v)])), G, v)
+    out["us_per_instance_jacobi_cert"] = timeit(jax.jit(V(
+        lambda g, v: [la.min_eig(F, cfg.ipm.jacobi_sweeps) for F in evaluate(g, v)])), G, v)
+    try:
+        from identifier_cost import measure
+        idc = measure(repeats=args.repeats)
+        out["identifier_us_per_draw_step"] = idc["new_us_per_draw_step"]
+        out["identifier_old_qr_us_per_draw_step"] = idc["old_qr_us_per_draw_step"]
+    except Exception as exc:  # noqa: BLE001  (reported, not hidden)
+        out["identifier_error"] = repr(exc)
+    out["targets"] = {
+        "iteration_us": {"target": "<= 15", "value": out["us_per_instance_newton"],
+                         "met": bool(out["us_per_instance_newton"] <= 15)},
+        "certificate_us": {"target": "<= 5", "value": out["us_per_instance_pivot_cert"],
+                           "met": bool(out["us_per_instance_pivot_cert"] <= 5)}}
     text = json.dumps(out, indent=2)
     print(text)
     if args.json:

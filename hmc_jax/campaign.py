@@ -202,10 +202,24 @@ def run_campaign(study_path: str | Path, out: str | Path, *, draws: int | None =
                            trajectory(study, table, i, sd))
     manifest["runs"].append({"draws_run": len(todo), "seconds": time.perf_counter() - t_run,
                              **timings})
+    C = len(study.channels)
+    channel_steps = n * study.n_steps * C
     manifest.update(status="complete", finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
-                    passed=int(allrows["passed"].sum()))
+                    passed=int(allrows["passed"].sum()),
+                    # the LMI layer's health over the whole campaign (issue 8): an
+                    # applied gain without a certificate must never happen
+                    lmi={"channel_steps": channel_steps,
+                         "uncertified_gains_applied": _total(allrows, "lmi_uncertified_applied"),
+                         "fallback_steps": _total(allrows, "lmi_fallback_steps"),
+                         "resolves": _total(allrows, "lmi_resolves"),
+                         "budget_hits": _total(allrows, "lmi_budget_hits")})
     _write_json(out / "manifest.json", manifest)
     return out / "draws.parquet"
+
+
+def _total(rows: pd.DataFrame, column: str) -> int | None:
+    """Sum of an integer column (None for a folder written before it existed)."""
+    return int(rows[column].sum()) if column in rows.columns else None
 
 
 def draw_inputs(study: Study, table: pd.DataFrame, ids: Sequence[int], seed: int):

@@ -37,6 +37,10 @@ def test_rows_and_columns(campaign):
     assert man["identity"]["draws"] == 6 and man["identity"]["sampler"] == "mc"
     assert "jax" in man["versions"]
     assert (out / "trajectories" / "draw-000001.parquet").exists()
+    # the LMI health of the whole campaign, summed from the rows (issue 8)
+    assert man["lmi"]["uncertified_gains_applied"] == int(df["lmi_uncertified_applied"].sum()) == 0
+    assert man["lmi"]["resolves"] == int(df["lmi_resolves"].sum())
+    assert man["lmi"]["channel_steps"] == 6 * 150 * 3
 
 
 def test_dispersed_values_in_rows_match_the_sampler(campaign):

@@ -30,6 +30,15 @@ BAD = [
     ("NaN", "[sim]\nplant = 'characteristic'\nduration_s = nan\n", ["sim.duration_s", "finite"]),
     ("wrong sign of a damping coefficient", "[aero]\nkyy = 0.2\n", ["aero.kyy", "negative"]),
     ("not TOML", "[sim\n", ["not valid TOML"]),
+    # issue 8: the tracking keys
+    ("iterations_per_step < 1", "[lmi]\niterations_per_step = 0\n",
+     ["lmi.iterations_per_step", ">= 1"]),
+    ("iterations_per_step not an integer", "[lmi]\niterations_per_step = 1.5\n",
+     ["lmi.iterations_per_step", "integer"]),
+    ("resolve not one of the three", "[lmi]\nresolve = 'sometimes'\n",
+     ["lmi.resolve", "'sometimes'", "every_step", "cached", "tracking"]),
+    ("gap_target = 0", "[lmi]\ngap_target = 0.0\n", ["lmi.gap_target", "> 0"]),
+    ("gap_target = 1", "[lmi]\ngap_target = 1.0\n", ["lmi.gap_target", "< 1"]),
 ]
 
 

@@ -101,3 +101,37 @@ def test_a_draw_does_not_depend_on_its_batch_mates(setup):
                                       err_msg=name)
     np.testing.assert_allclose(np.asarray(out1.trajectory["angles"])[:, 0],
                                np.asarray(out.trajectory["angles"])[:, 1], rtol=0, atol=1e-5)
+
+
+@pytest.mark.timeout(900)
+def test_tracking_applies_only_certified_gains_and_matches_every_step(setup):
+    """``resolve = "tracking"`` (one fixed-gap Newton step per control step, re-solving
+    to convergence where the iterate is not certified or off the path) against the
+    converged ``every_step`` run of the same draws: the same pass/fail for every
+    requirement and draw, α within 1e-3°, commanded deflections within 0.5° (the
+    issue's fidelity criteria). Every applied gain carries a certificate: no fallback
+    to an uncertified gain, ``uncertified_applied`` is zero, and wherever the step's
+    gain is the tracking iterate's, the step counts no re-solve."""
+    st, table, studies, batch, cfg, ctl, out = setup
+    cfg_t = cfg._replace(resolve="tracking")
+    outt = engine.run_jit(cfg_t, ctl, batch)
+    acc = outt.acc
+    assert int(np.asarray(acc.uncertified_applied).sum()) == 0
+    assert int(np.asarray(acc.uncertified).sum()) == 0
+    n_steps = cfg.n_steps
+    res = np.asarray(acc.resolves)
+    assert np.all(res >= 1) and np.all(res <= n_steps)  # the first step always re-solves
+    # re-solves recorded per step are exactly those counted
+    assert int(np.asarray(outt.trajectory["resolved"]).sum()) == int(res.sum())
+    rows_t = outcome_rows(outt, st, np.arange(3))
+    rows_e = outcome_rows(out, st, np.arange(3))
+    assert list(rows_t["passed"]) == list(rows_e["passed"])
+    from hmc_jax.analysis import requirement_flags
+    ft, fe = requirement_flags(rows_t, st), requirement_flags(rows_e, st)
+    assert ft.equals(fe)
+    dal = np.degrees(np.abs(np.asarray(outt.trajectory["angles"])
+                            - np.asarray(out.trajectory["angles"]))).max()
+    assert dal <= 1e-3
+    dde = np.degrees(np.abs(np.asarray(outt.trajectory["delta_cmd"])
+                            - np.asarray(out.trajectory["delta_cmd"]))).max()
+    assert dde <= 0.5

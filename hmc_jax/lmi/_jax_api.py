@@ -8,7 +8,8 @@ linear algebra, ``_jax_linalg``), so it runs under ``jax.jit``, ``jax.vmap`` and
 Steps: normalise (``_jax_problem.normalise``: the cvxpy backend's scalings), map the
 warm start into the new normalisation, build the affine basis of every LMI from
 ``lmi_blocks``, run the interior-point method (``_jax_ipm``), check the eigenvalue
-certificate at the returned point (plain-jnp Jacobi, normalised coordinates, no margin)
+certificate at the returned point (Cholesky pivots of every LMI decide it, plain-jnp Jacobi
+eigenvalues are reported; normalised coordinates, no margin)
 and map the point back to the caller's units.
 """
 from __future__ import annotations
@@ -75,10 +76,11 @@ class JaxLMIResult(NamedTuple):
     """One solve in the caller's units (a PyTree; batch axes lead every field).
 
     ``status`` is an int code into ``STATUSES`` (``status_name`` gives the strings):
-    ``certified`` only if the smallest eigenvalue of every LMI matrix and of ``Q̃`` at
-    the returned point is ``> 0`` (``min_eig``, normalised coordinates, no margin:
+    ``certified`` only if every LMI matrix and ``Q̃`` at the returned point is positive
+    definite, decided by their Cholesky pivots (normalised coordinates, no margin:
     congruence preserves inertia, so this is positive definiteness of the paper's
-    matrices). ``infeasible``: no strictly feasible point was reached within the budget
+    matrices); ``min_eig`` reports the smallest Jacobi eigenvalue of the same matrices
+    (the tests check that the two agree, and numpy's ``eigvalsh`` on each). ``infeasible``: no strictly feasible point was reached within the budget
     (or a Farkas certificate was found); then ``K, a, Q, Y`` are NaN.
     """
 
@@ -153,6 +155,16 @@ def certificate_jax(st, data, v, sweeps: int):
     return names, jnp.stack([eig[nm] for nm in names])
 
 
+def _pivots_pd(st, data, v, unroll: bool):
+    """Every LMI matrix (no margin) and ``Q̃`` at ``v`` has positive Cholesky pivots."""
+    mats = block_matrices(st, data, v)
+    mats["Q"] = unpack(st, v)[0]
+    ok = jnp.all(jnp.isfinite(v))
+    for M in mats.values():
+        ok = ok & jnp.all(is_pd(jnp.where(jnp.isfinite(M), M, -1.0), unroll))
+    return ok
+
+
 def still_feasible(problem: JaxProblem, Q, Y, a, X0, config: JaxConfig = JaxConfig()):
     """Whether a point ``(Q, Y, a, X₀)`` (caller's units) strictly satisfies every LMI of
     ``problem``: the test of a cached solution against the current step's data.
@@ -168,12 +180,7 @@ def still_feasible(problem: JaxProblem, Q, Y, a, X0, config: JaxConfig = JaxConf
     st = structure(problem)
     data, s, w = normalise(problem, config.x_floor)
     v = _normalised_point(st, problem, Q, Y, a, X0, s, w)
-    mats = block_matrices(st, data, v)
-    mats["Q"] = Q / s**2
-    ok = jnp.all(jnp.isfinite(v))
-    for M in mats.values():
-        ok = ok & jnp.all(is_pd(jnp.where(jnp.isfinite(M), M, -1.0), config.ipm.unroll))
-    return ok
+    return _pivots_pd(st, data, v, config.ipm.unroll)
 
 
 def _normalised_point(st, prob: JaxProblem, Q, Y, a, X0, s, w):
@@ -235,13 +242,17 @@ def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig())
     v = state.v
     _, _, _, rel_p, _, rel_gap = _jax_ipm.residuals(groups, state, st.a_index)
     found = rel_p <= 10.0 * ic.feas_tol  # R_p ≈ 0: F(v) = S ≻ 0
+    # The certificate decision: Cholesky pivots of every LMI matrix (no margin) and of
+    # Q̃ (Sylvester: exactly positive definiteness). The Jacobi eigenvalues are only
+    # reported (``min_eig``); where nobody reads them (the engine) XLA drops them.
     _, eigs = certificate_jax(st, data, v, ic.jacobi_sweeps)
     lam = jnp.min(eigs)
+    pd = _pivots_pd(st, data, v, ic.unroll)
     Qn, Yn, an, Xn = unpack(st, v)
     K, okK = spd_solve(Qn, Yn, ic.unroll)  # rows of K = Ỹ Q̃⁻¹ (Q̃ symmetric)
-    finite = jnp.all(jnp.isfinite(v)) & jnp.isfinite(lam) & jnp.all(jnp.isfinite(K))
+    finite = jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(K))
     status = jnp.where(
-        found & finite & okK & (lam > 0.0), CERTIFIED_CODE,
+        found & finite & okK & pd, CERTIFIED_CODE,
         jnp.where(~found, INFEASIBLE_CODE,
                   jnp.where(finite, UNCERTIFIED_CODE, SOLVER_ERROR_CODE))).astype(jnp.int32)
 

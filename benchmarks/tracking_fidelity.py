@@ -1,0 +1,180 @@
+"""Fidelity and cost of ``lmi.resolve = "tracking"`` against the converged ``every_step``.
+
+    python benchmarks/tracking_fidelity.py --json OUT.json [--draws 64] [--steps 2000]
+        [--iterations 1,2,3,4] [--studies studies/mc/aero_uniform.toml,
+         studies/mc/ablation_ago.toml] [--a-every 10]
+
+For each study (its first D draws, its horizon or --steps) and each
+``iterations_per_step``, on the same draws in one process:
+
+* ``fallback_share``: channel-steps that kept an older certified gain; ``resolve_share``:
+  channel-steps re-solved to convergence (the iterate not certified or off the path);
+  ``uncertified_applied``: steps whose applied gain was never certified (must be 0);
+* ``a_ratio``: ``a_tracking / a_converged`` at the *same* state and data — every
+  ``--a-every``-th step where the tracking iterate's gain was applied, the recorded
+  step's problem (x, θ̂, umax) solved to convergence by the JAX backend (cold, 60
+  iterations); median, p99 and max over those channel-steps;
+* ``a_increase_share``: steps where a channel's applied ``a`` rose from the previous
+  step (the stability argument of Theorem 2 uses its decrease; reported, not assumed);
+* per-draw metric differences against ``every_step`` (largest absolute), pass/fail
+  agreement per requirement and draw, and the paired tests of ``hmc-jax compare``
+  (McNemar exact on each requirement, Wilcoxon on each metric);
+* draw-steps per second of both runs (after compilation).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import stats
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hmc_jax import assemble, dispersions, engine, study, tracking  # noqa: E402
+from hmc_jax.analysis import requirement_flags  # noqa: E402
+from hmc_jax.campaign import draw_inputs  # noqa: E402
+from hmc_jax.lmi import _jax_api as api  # noqa: E402
+from hmc_jax.lmi._jax_ipm import IPMConfig  # noqa: E402
+from hmc_jax.records import outcome_rows  # noqa: E402
+
+METRICS = ["alpha_err_deg", "phi_err_deg", "beta_max_deg", "max_abs_de_deg",
+           "max_abs_da_deg", "max_abs_dr_deg", "max_abs_wx_deg_s", "max_abs_wy_deg_s",
+           "max_abs_wz_deg_s"]
+CONVERGED = api.JaxConfig(ipm=IPMConfig(max_iter=60, unroll=True))
+
+
+def _run(st, batch, resolve):
+    cfg = assemble.engine_config(st, resolve=resolve, record=True)
+    ctl = assemble.controls(st)
+    out = engine.run_jit(cfg, ctl, batch)
+    jax.block_until_ready(out.acc)
+    t0 = time.perf_counter()
+    out = engine.run_jit(cfg, ctl, batch)
+    jax.block_until_ready(out.acc)
+    run_s = time.perf_counter() - t0
+    return jax.tree_util.tree_map(np.asarray, out), run_s, cfg, ctl
+
+
+def _a_ratio(out, cfg, ctl, batch, every: int):
+    """``a_tracking / a_converged`` on every ``every``-th step where the iterate's gain
+    was applied (certified, not re-solved)."""
+    rec = out.trajectory
+    use = rec["certified"] & ~rec["resolved"]
+    use[np.arange(use.shape[0]) % every != 0] = False
+    k, d, c = np.nonzero(use)
+    if len(k) == 0:
+        return None
+    theta = rec["theta"][k, d, c]
+    A, B, _ = tracking.augmented_system(theta[:, 0], theta[:, 1], theta[:, 2], cfg.dt)
+    cmd = np.asarray(batch.command)[d, np.asarray(engine._idx(cfg))[c]]
+    ymax = np.asarray(jax.vmap(tracking.constraint_bounds)(
+        np.asarray(ctl.angle_max)[c], np.asarray(ctl.rate_max)[c], cmd))
+    solve = jax.jit(jax.vmap(lambda A_, B_, x_, u_, y_, w_: api.solve(
+        engine._problem(cfg, ctl, A_, B_, x_, u_, y_), w_, CONVERGED)[0]))
+    w0 = api.warm_init(engine._problem(cfg, ctl, jnp.asarray(A[0]), jnp.asarray(B[0]),
+                                       jnp.asarray(rec["x"][k[0], d[0], c[0]]),
+                                       jnp.asarray(rec["umax"][k[0], d[0], c[0]]),
+                                       jnp.asarray(ymax[0])))
+    W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (len(k),) + v.shape), w0)
+    res = solve(jnp.asarray(A), jnp.asarray(B), jnp.asarray(rec["x"][k, d, c]),
+                jnp.asarray(rec["umax"][k, d, c]), jnp.asarray(ymax), W)
+    ok = np.asarray(res.status) == api.CERTIFIED_CODE
+    r = rec["a"][k, d, c][ok] / np.asarray(res.a)[ok]
+    return {"n": int(ok.sum()), "median": float(np.median(r)),
+            "p99": float(np.percentile(r, 99)), "max": float(r.max()), "min": float(r.min())}
+
+
+def _a_increase_share(out):
+    a = out.trajectory["a"]  # (steps, D, C), NaN where no fresh certificate
+    up = (a[1:] > a[:-1] * (1 + 1e-12)) & np.isfinite(a[1:]) & np.isfinite(a[:-1])
+    both = np.isfinite(a[1:]) & np.isfinite(a[:-1])
+    return float(up.sum() / max(1, both.sum()))
+
+
+def _paired_tests(rows_t, rows_e, st):
+    ft, fe = requirement_flags(rows_t, st), requirement_flags(rows_e, st)
+    reqs = {}
+    for name in ft.columns:
+        x, y = ft[name].to_numpy(), fe[name].to_numpy()
+        b, c = int((x & ~y).sum()), int((~x & y).sum())
+        p = float(stats.binomtest(b, b + c, 0.5).pvalue) if b + c else 1.0
+        reqs[name] = {"agree": int((x == y).sum()), "of": len(x), "mcnemar_p": p}
+    mets = {}
+    for m in METRICS:
+        x, y = rows_t[m].to_numpy(float), rows_e[m].to_numpy(float)
+        ok = np.isfinite(x) & np.isfinite(y)
+        p = float(stats.wilcoxon(x[ok], y[ok]).pvalue) if np.any(x[ok] != y[ok]) else 1.0
+        mets[m] = {"max_abs_diff": float(np.max(np.abs(x[ok] - y[ok]))) if ok.any() else None,
+                   "wilcoxon_p": p}
+    return reqs, mets
+
+
+def one_study(path, D, steps, iterations, a_every):
+    st = study.load(path)
+    if steps:
+        dur = steps * st.sim.dt_s
+        st = dataclasses.replace(st, sim=dataclasses.replace(
+            st.sim, duration_s=dur, settle_s=min(st.sim.settle_s, dur / 2)))
+    n = st.n_steps
+    table = dispersions.sample(st, range(D), seed=st.campaign.seed,
+                               total=max(D, st.campaign.draws))
+    _, batch = draw_inputs(st, table, list(range(D)), st.campaign.seed)
+    ref, ref_s, _, _ = _run(st, batch, "every_step")
+    rows_e = outcome_rows(ref, st, np.arange(D))
+    out = {"study": str(path), "draws": D, "steps": n,
+           "draw_steps_per_s_every_step": D * n / ref_s, "by_iterations": {}}
+    C = len(st.channels)
+    for it in iterations:
+        sti = dataclasses.replace(st, lmi=dataclasses.replace(st.lmi, iterations_per_step=it))
+        tr, tr_s, cfg, ctl = _run(sti, batch, "tracking")
+        rows_t = outcome_rows(tr, sti, np.arange(D))
+        reqs, mets = _paired_tests(rows_t, rows_e, st)
+        dal = float(np.degrees(np.abs(tr.trajectory["angles"]
+                                      - ref.trajectory["angles"])).max())
+        out["by_iterations"][str(it)] = {
+            "draw_steps_per_s": D * n / tr_s, "speedup_vs_every_step": ref_s / tr_s,
+            "fallback_share": float(tr.acc.fallback.sum() / (D * n * C)),
+            "resolve_share": float(tr.acc.resolves.sum() / (D * n * C)),
+            "uncertified_applied": int(tr.acc.uncertified_applied.sum()),
+            "a_ratio": _a_ratio(tr, cfg, ctl, batch, a_every),
+            "a_increase_share": _a_increase_share(tr),
+            "a_increase_share_every_step": _a_increase_share(ref),
+            "max_abs_angle_diff_deg": dal,
+            "same_pass_fail": bool(all(r["agree"] == r["of"] for r in reqs.values())),
+            "requirements": reqs, "metrics": mets,
+        }
+        print(json.dumps({"study": path, "iterations": it,
+                          **{k: v for k, v in out["by_iterations"][str(it)].items()
+                             if k not in ("requirements", "metrics")}}), flush=True)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", required=True)
+    ap.add_argument("--draws", type=int, default=64)
+    ap.add_argument("--steps", type=int, default=0, help="0: the study's horizon")
+    ap.add_argument("--iterations", default="1,2,3,4")
+    ap.add_argument("--studies", default="studies/mc/aero_uniform.toml,"
+                                         "studies/mc/ablation_ago.toml")
+    ap.add_argument("--a-every", type=int, default=10)
+    args = ap.parse_args(argv)
+    its = [int(v) for v in args.iterations.split(",")]
+    res = {"device": str(jax.devices()[0]), "studies": []}
+    for p in args.studies.split(","):
+        path = p if Path(p).is_absolute() else str(ROOT / p)
+        res["studies"].append(one_study(path, args.draws, args.steps, its, args.a_every))
+        Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
+    print(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,123 @@
+"""Path-following across control steps (``hmc_jax.lmi._jax_track``) against references.
+
+References:
+* the optimum of each step's LMI problem from the cvxpy + Clarabel backend (the
+  reference path): a strictly feasible iterate can never beat it, and a centred
+  iterate at relative gap ``g`` exceeds it by at most about ``g·a`` (weak duality:
+  ``ã − ã* ≤ Σ tr(SZ)`` for a primal-dual feasible pair);
+* numpy's ``eigvalsh`` of every ``lmi_blocks`` matrix at each certified iterate (the
+  certificate is decided by Cholesky pivots in plain jnp; numpy must agree).
+Instances: the paper's per-channel problems of tests/test_lmi_jax.py.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hmc_jax.lmi import _jax_api as api, _jax_ipm as ipm, _jax_track as trk
+from hmc_jax.lmi import robust_gain
+from hmc_jax.lmi._jax_problem import problem_from_arrays
+from test_lmi_jax import WU, WX, _numpy_min_eig, paper_instances, paper_kw
+
+N = 12
+GAP = 1e-3
+SOLVER = api.JaxConfig(ipm=ipm.IPMConfig(max_iter=30, unroll=True, warm_gap=GAP))
+TRACK = trk.TrackConfig(iterations=1, gap_target=GAP)
+
+
+def _prob(A, B, x, umax, ymax):
+    kw = paper_kw(jnp.reshape(umax, (1,)), ymax)
+    return problem_from_arrays(A[None], B[None], x, WX, WU, **kw)
+
+
+@pytest.fixture(scope="module")
+def compiled():
+    solve = jax.jit(jax.vmap(lambda A, B, x, u, y, w: api.solve(_prob(A, B, x, u, y), w,
+                                                                SOLVER)))
+    start = jax.jit(jax.vmap(lambda A, B, x, u, y, w: trk.from_warm(_prob(A, B, x, u, y), w,
+                                                                    TRACK)))
+    step = jax.jit(jax.vmap(lambda A, B, x, u, y, t: trk.step(_prob(A, B, x, u, y), t, TRACK)))
+    return solve, start, step
+
+
+def _instances():
+    A, B, x, umax, ymax = paper_instances(N + 2, seed=5)
+    # feasible ones with a state that matters (‖x‖ ≥ 1e-3) so that the data move
+    keep = np.argsort(-np.linalg.norm(x[:-2], axis=1))[:N]
+    return A[keep], B[keep], x[keep], umax[keep], ymax[keep]
+
+
+def _clarabel_a(A, B, x, umax, ymax):
+    return np.array([robust_gain(A[i], B[i], x[i], WX, WU, **paper_kw(umax[i], ymax[i])).a
+                     for i in range(len(x))])
+
+
+def _as_result(inst, res):
+    A, B, x, umax, ymax = inst
+    return dict(A=A, B=B, x=x, umax=umax, ymax=ymax), res
+
+
+@pytest.mark.timeout(600)
+def test_tracking_on_moving_data_stays_certified_and_near_the_optimum(compiled):
+    """From a converged solve, 30 steps of one Newton step each while the state
+    contracts by 1 % a step and the input bound wobbles by ±0.1 %: every step is
+    certified (numpy agrees) and never below Clarabel's optimum of that step's data.
+    Where the step stays on the path (both step lengths ≥ ``min_step``; elsewhere the
+    engine re-solves) it is within 1 + 5·gap_target of that optimum (the gap target's
+    sub-optimality, with slack for the lag of one step), and it does so for most
+    instance-steps."""
+    solve, start, step = compiled
+    A, B, x, umax, ymax = _instances()
+    w0 = api.warm_init(_prob(A[0], B[0], x[0], umax[0], ymax[0]))
+    W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (N,) + v.shape), w0)
+    args = tuple(jnp.asarray(v) for v in (A, B, x, umax, ymax))
+    res, W1 = solve(*args, W)
+    assert np.all(np.asarray(res.status) == api.CERTIFIED_CODE)
+    T = start(*args, W1)
+    assert np.all(np.asarray(T.valid))
+    rng = np.random.default_rng(0)
+    ratios, on = [], []
+    for k in range(30):
+        x = x * 0.99
+        umax = umax * (1.0 + rng.uniform(-1e-3, 1e-3, N))
+        args = tuple(jnp.asarray(v) for v in (A, B, x, umax, ymax))
+        r, T = step(*args, T)
+        assert np.all(np.asarray(r.certified)), k
+        assert np.all(np.asarray(T.valid)), k
+        if k % 10 == 0 or k == 29:
+            a_ref = _clarabel_a(A, B, x, umax, ymax)
+            ratios.append(np.asarray(r.a) / a_ref)
+            on.append(np.asarray(r.on_path))
+            p, rr = _as_result((A, B, x, umax, ymax), r)
+            for i in range(N):
+                assert _numpy_min_eig(p, i, rr) > 0.0, (k, i)
+    ratios, on = np.array(ratios), np.array(on)
+    print("a / a_clarabel:", ratios.round(5), "on path:", on.astype(int))
+    assert ratios.min() >= 1.0 - 1e-6
+    assert on.mean() >= 0.75
+    assert ratios[on].max() <= 1.0 + 5 * GAP  # measured: 1.0032 (first step), 1.0002 after
+    # the gap is held at its target (the iterate is centred there, not converged)
+    np.testing.assert_allclose(np.asarray(r.rel_gap), GAP, rtol=0.2)
+
+
+@pytest.mark.timeout(600)
+def test_a_jump_in_the_data_is_not_certified_silently(compiled):
+    """A state ten times outside the carried iterate's ellipsoid cannot be followed by
+    one Newton step: the step comes back not certified or off the path (so the engine
+    re-solves), and whatever it says certified passes numpy's eigenvalue check."""
+    solve, start, step = compiled
+    A, B, x, umax, ymax = _instances()
+    w0 = api.warm_init(_prob(A[0], B[0], x[0], umax[0], ymax[0]))
+    W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (N,) + v.shape), w0)
+    args = tuple(jnp.asarray(v) for v in (A, B, x, umax, ymax))
+    _, W1 = solve(*args, W)
+    T = start(*args, W1)
+    x2 = x * 10.0
+    r, _ = step(*(jnp.asarray(v) for v in (A, B, x2, umax, ymax)), T)
+    followed = np.asarray(r.certified) & np.asarray(r.on_path)
+    assert not followed.all()
+    p, rr = _as_result((A, B, x2, umax, ymax), r)
+    for i in np.where(np.asarray(r.certified))[0]:
+        assert _numpy_min_eig(p, i, rr) > 0.0
