@@ -15,6 +15,11 @@ import pytest
 
 from hmc_jax.cli import main
 
+# Six full runs of the reference path (cvxpy + Clarabel at every step) in one fixture:
+# measured 574 s for the whole suite before, but over the 600 s default on a loaded
+# 2-core machine (this stop), so the module gets its own limit.
+pytestmark = pytest.mark.timeout(1800)
+
 STUDIES = Path(__file__).resolve().parents[1] / "studies" / "paper"
 NAMES = ["case1", "case2", "case3", "case4", "case3_measurement_noise", "case3_plain_ls"]
 
