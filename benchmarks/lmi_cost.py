@@ -119,7 +119,8 @@ def main(argv=None):
 
     G, v = jax.jit(V(lambda *a: point(*a)[:2]))(*a2, T1)
     S, Z = T1.S, T1.Z
-    nu, ai = barrier_parameter(jax.tree_util.tree_map(lambda x: x[0], G)), 9
+    nu = barrier_parameter(jax.tree_util.tree_map(lambda x: x[0], G))
+    ai = structure(prob(*(a[0] for a in a2))).a_index
     u = tc.unroll
     out["us_per_instance_newton"] = timeit(jax.jit(V(
         lambda g, v, S, Z: trk._newton(g, v, S, Z, nu, ai, tc))), G, v, S, Z)

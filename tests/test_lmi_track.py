@@ -49,6 +49,16 @@ def _instances():
     return A[keep], B[keep], x[keep], umax[keep], ymax[keep]
 
 
+def _converged(solve):
+    """The instances, their arguments, and the converged solve's result and warm start."""
+    A, B, x, umax, ymax = _instances()
+    w0 = api.warm_init(_prob(A[0], B[0], x[0], umax[0], ymax[0]))
+    W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (N,) + v.shape), w0)
+    args = tuple(jnp.asarray(v) for v in (A, B, x, umax, ymax))
+    res, W1 = solve(*args, W)
+    return (A, B, x, umax, ymax), args, res, W1
+
+
 def _clarabel_a(A, B, x, umax, ymax):
     return np.array([robust_gain(A[i], B[i], x[i], WX, WU, **paper_kw(umax[i], ymax[i])).a
                      for i in range(len(x))])
@@ -69,11 +79,7 @@ def test_tracking_on_moving_data_stays_certified_and_near_the_optimum(compiled):
     sub-optimality, with slack for the lag of one step), and it does so for most
     instance-steps."""
     solve, start, step = compiled
-    A, B, x, umax, ymax = _instances()
-    w0 = api.warm_init(_prob(A[0], B[0], x[0], umax[0], ymax[0]))
-    W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (N,) + v.shape), w0)
-    args = tuple(jnp.asarray(v) for v in (A, B, x, umax, ymax))
-    res, W1 = solve(*args, W)
+    (A, B, x, umax, ymax), args, res, W1 = _converged(solve)
     assert np.all(np.asarray(res.status) == api.CERTIFIED_CODE)
     T = start(*args, W1)
     assert np.all(np.asarray(T.valid))
@@ -108,11 +114,7 @@ def test_a_jump_in_the_data_is_not_certified_silently(compiled):
     one Newton step: the step comes back not certified or off the path (so the engine
     re-solves), and whatever it says certified passes numpy's eigenvalue check."""
     solve, start, step = compiled
-    A, B, x, umax, ymax = _instances()
-    w0 = api.warm_init(_prob(A[0], B[0], x[0], umax[0], ymax[0]))
-    W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (N,) + v.shape), w0)
-    args = tuple(jnp.asarray(v) for v in (A, B, x, umax, ymax))
-    _, W1 = solve(*args, W)
+    (A, B, x, umax, ymax), args, _, W1 = _converged(solve)
     T = start(*args, W1)
     x2 = x * 10.0
     r, _ = step(*(jnp.asarray(v) for v in (A, B, x2, umax, ymax)), T)

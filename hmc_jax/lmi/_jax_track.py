@@ -125,6 +125,15 @@ def _dep_scale(groups, rho):
     return out
 
 
+def _rescaled(groups, S, Z, rho):
+    """``S``, ``Z`` stored at scale ``s_old`` in the coordinates of ``s_new``
+    (``ρ = s_old/s_new``): ``S' = T S T``, ``Z' = ρ² T⁻¹ Z T⁻¹`` (module docstring)."""
+    ts = _dep_scale(groups, rho)
+    S = tuple(t[..., :, None] * Si * t[..., None, :] for Si, t in zip(S, ts))
+    Z = tuple(rho**2 * Zi / (t[..., :, None] * t[..., None, :]) for Zi, t in zip(Z, ts))
+    return S, Z
+
+
 def _x0(st, problem, X):
     """Normalised ``X̃ = diag(1/umax) X₀ diag(1/umax)`` → ``X₀``."""
     if not st.has_umax:
@@ -162,9 +171,7 @@ def from_warm(problem: JaxProblem, warm: WarmStart,
     groups, _ = affine_blocks(st, data, config.margin)
     v = _normalised_point(st, problem, warm.Q, warm.Y, warm.a, warm.X0, s, w)
     S = evaluate(groups, v)
-    rho = jnp.where(warm.s > 0, warm.s, s) / s
-    Z = tuple(rho**2 * Zi / (t[..., :, None] * t[..., None, :])
-              for Zi, t in zip(warm.Z, _dep_scale(groups, rho)))
+    _, Z = _rescaled(groups, (), warm.Z, jnp.where(warm.s > 0, warm.s, s) / s)
     ok = warm.valid & jnp.all(jnp.isfinite(v))
     for X in S + Z:
         ok = ok & jnp.all(is_pd(jnp.where(jnp.isfinite(X), X, -1.0), config.unroll))
@@ -227,10 +234,7 @@ def step(problem: JaxProblem, state: TrackState, config: TrackConfig = TrackConf
     data, s, w = normalise(problem, config.x_floor)
     groups, _ = affine_blocks(st, data, config.margin)
     v = _normalised_point(st, problem, state.Q, state.Y, state.a, state.X0, s, w)
-    rho = state.s / s
-    ts = _dep_scale(groups, rho)
-    S = tuple(t[..., :, None] * Si * t[..., None, :] for Si, t in zip(state.S, ts))
-    Z = tuple(rho**2 * Zi / (t[..., :, None] * t[..., None, :]) for Zi, t in zip(state.Z, ts))
+    S, Z = _rescaled(groups, state.S, state.Z, state.s / s)
     healthy = state.valid & jnp.all(jnp.isfinite(v))
     v, S, Z, healthy, steps = _iterate(groups, v, S, Z, healthy, config.iterations,
                                        st.a_index, config)
