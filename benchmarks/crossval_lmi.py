@@ -2,7 +2,7 @@
 
     python benchmarks/crossval_lmi.py --n 1000 --json OUT.json
 
-Instances: the paper's per-channel augmented tracking model (hmc_jax.tracking; READING
+Instances: the paper's per-channel augmented tracking model (hmc_jax.models.tracking; READING
 §4), one vertex, with the case-4 weights and bounds (Wx = 1000 I, Wu = 10, γ = 1e5,
 dmax = 1e-4 deg², |δ| ≤ 30° − |uc|, angle and 60 °/s rate rows), the parameters drawn
 over the dispersion ranges (f1 ∈ [1.99, 2.01], f2 = 1 − f1 ± 0.01, g per channel) and
@@ -33,7 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import hmc_jax  # noqa: F401,E402  (enables float64)
-from hmc_jax import tracking
+from hmc_jax.models import tracking
 from hmc_jax.lmi import (
     ACCURATE_SOLVER_OPTS,
     STATUSES,

@@ -4,7 +4,7 @@
 
 What is timed, in one process, on the same windows: the engine's per-step pattern,
 ``identify`` then ``push``, for ``channels`` channels vmapped inside ``draws`` draws
-vmapped (as ``hmc_jax.engine`` nests them), jitted, inside a ``lax.scan`` over
+vmapped (as ``hmc_jax.loops.engine`` nests them), jitted, inside a ``lax.scan`` over
 ``steps`` steps (so no per-step dispatch is counted). ``old``: the Householder-QR solve
 on the window's buffers (``IdentifierConfig(solver="qr")``, the only path before) with
 the buffer-only push it had; ``new``: the default ``IdentifierConfig`` (sliding Gram
@@ -32,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import hmc_jax  # noqa: F401,E402  (float64)
-from hmc_jax import gray_id  # noqa: E402
+from hmc_jax.models import gray_id  # noqa: E402
 
 #: α channel (READING.md §2; m1, m2, Δ chosen), the truth of the generated data.
 THETA = np.array([1.9968, -1.0032, 2.4e-3, 0.003, -0.002, 1e-5])

@@ -4,7 +4,7 @@
 
 Instances: benchmarks/crossval_lmi.py's draw (the paper's per-channel problems over the
 dispersion ranges), solved cold once (16+ iterations) and then timed warm on the next
-closed-loop state, with the engine's solver settings (``hmc_jax.assemble``). Pieces, each
+closed-loop state, with the engine's solver settings (``hmc_jax.loops.settings``). Pieces, each
 a separately jitted, vmapped program over all instances (the time of a piece includes
 the pieces above it, so the differences are the costs): ``blocks`` (normalise and the
 affine basis of every LMI), ``init`` (+ the warm start), ``step`` (+ one interior-point

@@ -4,7 +4,7 @@
         [--draws 64] [--ref-draws 2] [--modes every_step,cached,tracking]
         [--memory-draws 4096 --memory-steps 2000]
 
-(a) reference: hmc_jax.simulate (Python loop, cvxpy + Clarabel) on draws 0..R-1;
+(a) reference: hmc_jax.loops.reference (Python loop, cvxpy + Clarabel) on draws 0..R-1;
 (b) engine, lmi.resolve = "every_step", on draws 0..D-1 (the first R are (a)'s draws);
 (c) engine, "cached", and (d) "tracking" (path-following, the study's
 lmi.iterations_per_step), on the same draws.
@@ -35,9 +35,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hmc_jax import assemble, dispersions, engine, metrics, noise, simulate, study  # noqa: E402
-from hmc_jax.campaign import draw_inputs  # noqa: E402
-from hmc_jax.records import outcome_rows  # noqa: E402
+from hmc_jax import study  # noqa: E402
+from hmc_jax.analysis import metrics  # noqa: E402
+from hmc_jax.campaign import draws as dispersions  # noqa: E402
+from hmc_jax.loops import engine, reference as simulate, settings as assemble  # noqa: E402
+from hmc_jax.models import noise  # noqa: E402
+from hmc_jax.campaign.chunks import draw_inputs  # noqa: E402
+from hmc_jax.campaign.records import outcome_rows  # noqa: E402
 
 METRICS = ["alpha_err_deg", "phi_err_deg", "beta_max_deg", "max_abs_de_deg",
            "max_abs_da_deg", "max_abs_dr_deg", "max_abs_wx_deg_s", "max_abs_wy_deg_s",

@@ -38,12 +38,15 @@ from scipy import stats
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hmc_jax import assemble, dispersions, engine, study, tracking  # noqa: E402
-from hmc_jax.analysis import requirement_flags  # noqa: E402
-from hmc_jax.campaign import draw_inputs  # noqa: E402
+from hmc_jax import study  # noqa: E402
+from hmc_jax.campaign import draws as dispersions  # noqa: E402
+from hmc_jax.loops import engine, settings as assemble  # noqa: E402
+from hmc_jax.models import tracking  # noqa: E402
+from hmc_jax.analysis.statistics import requirement_flags  # noqa: E402
+from hmc_jax.campaign.chunks import draw_inputs  # noqa: E402
 from hmc_jax.lmi import _jax_api as api  # noqa: E402
 from hmc_jax.lmi._jax_ipm import IPMConfig  # noqa: E402
-from hmc_jax.records import outcome_rows  # noqa: E402
+from hmc_jax.campaign.records import outcome_rows  # noqa: E402
 
 METRICS = ["alpha_err_deg", "phi_err_deg", "beta_max_deg", "max_abs_de_deg",
            "max_abs_da_deg", "max_abs_dr_deg", "max_abs_wx_deg_s", "max_abs_wy_deg_s",

@@ -50,7 +50,7 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_campaign(args) -> int:
-    from .campaign import run_campaign
+    from .campaign.chunks import run_campaign
     traj = [int(t) for t in args.trajectories.split(",") if t.strip()] if args.trajectories else []
     out = args.out
     if out is None:  # default: runs/<study name>/ (the study is validated here first)
@@ -67,7 +67,7 @@ def _cmd_campaign(args) -> int:
 
 
 def _cmd_replay(args) -> int:
-    from .replay import replay
+    from .analysis.replay import replay
     r = replay(args.dir, args.draw, args.out, alone=args.alone)
     verdict = ("reproduced" if r["reproduced"] else "NOT reproduced") if not args.alone \
         else "run alone (agreement about 1e-5 rad, not compared to a tolerance)"
@@ -78,14 +78,14 @@ def _cmd_replay(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    from .report import write_report
+    from .analysis.report import write_report
     paths = write_report(args.dir, args.out)
     print("report: " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
     return 0
 
 
 def _cmd_compare(args) -> int:
-    from .compare import write_compare
+    from .analysis.compare import write_compare
     paths = write_compare(args.dir_a, args.dir_b, args.out)
     res = json.loads(paths["json"].read_text())
     for r in res["requirements"]:

@@ -10,8 +10,9 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from . import __version__, metrics, plots
-from .simulate import simulate
+from . import __version__
+from .analysis import metrics, plots
+from .loops.reference import simulate
 from .study import Study
 
 

@@ -1,4 +1,4 @@
-"""Campaign statistics (hmc_jax.analysis) against closed forms and scipy.
+"""Campaign statistics (hmc_jax.analysis.statistics) against closed forms and scipy.
 
 References: the Clopper-Pearson limits as beta quantiles (Clopper & Pearson 1934:
 lower = Beta(α/2; k, n−k+1), upper = Beta(1−α/2; k+1, n−k)) and their k = 0, k = n
@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from hmc_jax import analysis
+from hmc_jax.analysis import statistics as analysis
 from hmc_jax.study import load
 from pathlib import Path
 
@@ -132,7 +132,7 @@ def test_saltelli_design_and_sobol_indices_reproduce_ishigami():
     """The 'saltelli' sampler's unit points and analysis.sobol_indices on the Ishigami
     function (a = 7, b = 0.1; Ishigami & Homma 1990; analytic indices from Sobol' &
     Levitan 1999: S1 = 0.3139, 0.4424, 0; ST = 0.5576, 0.4424, 0.2437)."""
-    from hmc_jax import _sampling
+    from hmc_jax.campaign import sampling as _sampling
     d, N = 3, 4096
     u = _sampling.unit_points("saltelli", 3, np.arange(N * (d + 2)), ("a", "b", "c"),
                               N * (d + 2))
@@ -162,7 +162,7 @@ def test_compare_finds_a_planted_difference_and_only_it(tmp_path, capsys):
     """B = A with 40 of 200 draws pushed past the α tracking bound: paired McNemar
     finds it (p = 2·0.5⁴⁰), the untouched requirements show no difference."""
     from hmc_jax.cli import main
-    from hmc_jax.compare import compare
+    from hmc_jax.analysis.compare import compare
     a = _table(200, seed=3)
     b = a.copy()
     b.loc[100:139, "alpha_err_deg"] = 0.9
@@ -191,7 +191,7 @@ def test_compare_finds_a_planted_difference_and_only_it(tmp_path, capsys):
 def test_summary_of_a_saltelli_campaign_has_sobol_indices(tmp_path):
     """summary() on a 'saltelli' folder: the table's rows are the design's, the output
     is additive in the ranks of kye (S1 = ST = 1 analytically) and ignores kyy, kxx."""
-    from hmc_jax import _sampling
+    from hmc_jax.campaign import sampling as _sampling
     st = load(TINY)
     names = tuple(n for n, d in st.dispersions.items() if d.dist != "fixed")
     N, d = 512, len(names)

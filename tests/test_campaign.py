@@ -12,7 +12,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from hmc_jax.campaign import CampaignError, run_campaign
+from hmc_jax.campaign.chunks import CampaignError, run_campaign
 from hmc_jax.cli import main
 
 TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
@@ -44,7 +44,8 @@ def test_rows_and_columns(campaign):
 
 
 def test_dispersed_values_in_rows_match_the_sampler(campaign):
-    from hmc_jax import dispersions, study
+    from hmc_jax.campaign import draws as dispersions
+    from hmc_jax import study
     _, df = campaign
     table = dispersions.sample(study.load(TINY), range(6), seed=7, total=6)
     pd.testing.assert_frame_equal(df[["draw", "kyy", "kye", "kxx"]], table[["draw", "kyy", "kye", "kxx"]])

@@ -1,4 +1,4 @@
-"""Tests of hmc_jax.charmodel against independent references.
+"""Tests of hmc_jax.models.charmodel against independent references.
 
 References: scipy.signal.cont2discrete (method 'zoh', a matrix exponential of the
 augmented system) and scipy.signal.ss2tf for the discretisation; closed-form limits
@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from scipy.signal import cont2discrete, ss2tf
 
-from hmc_jax import charmodel
-from hmc_jax.charmodel import PAPER_MODEL_RANGES, ChannelModel
-from hmc_jax.params import PAPER_AERO_RANGES, AeroCoeffs, PlantParams
-from hmc_jax.units import DEG
+from hmc_jax.models import charmodel
+from hmc_jax.models.charmodel import PAPER_MODEL_RANGES, ChannelModel
+from hmc_jax.models.params import PAPER_AERO_RANGES, AeroCoeffs, PlantParams
+from hmc_jax.models.units import DEG
 
 T = 0.01
 

@@ -1,4 +1,4 @@
-"""Monte Carlo dispersions (hmc_jax.dispersions, docs/dispersions.md).
+"""Monte Carlo dispersions (hmc_jax.campaign.draws, docs/dispersions.md).
 
 Each check is against something independent of the sampler's own code: the target
 distributions' CDFs (scipy.stats frozen distributions, Kolmogorov-Smirnov), the exact
@@ -21,11 +21,12 @@ import pytest
 from scipy import stats
 from scipy.stats import qmc
 
-from hmc_jax import dispersions, plant
+from hmc_jax.campaign import draws as dispersions
+from hmc_jax.models import plant
 from hmc_jax import study as study_mod
 from hmc_jax.errors import StudyError
-from hmc_jax.params import AERO_NAMES, PAPER_AERO_RANGES
-from hmc_jax.simulate import plant_params
+from hmc_jax.models.params import AERO_NAMES, PAPER_AERO_RANGES
+from hmc_jax.loops.reference import plant_params
 
 ROOT = Path(__file__).resolve().parents[1]
 CASE4 = tomllib.loads((ROOT / "studies" / "paper" / "case4.toml").read_text())

@@ -1,6 +1,6 @@
 """The batched engine against the single-run reference path, compile-once, failures as data.
 
-Reference: hmc_jax.simulate.simulate (Python loop, cvxpy + Clarabel) on the same draws
+Reference: hmc_jax.loops.reference.simulate (Python loop, cvxpy + Clarabel) on the same draws
 (same dispersed values, same noise stream). The two paths share the plant, identifier,
 compensation and LMI problem definition; they differ in the LMI solver (JAX barrier vs
 Clarabel: a within 1e-4, K within 1e-3 relative, tests/test_lmi_jax.py), so their
@@ -13,9 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hmc_jax import assemble, dispersions, engine, metrics, noise, simulate, study
-from hmc_jax.campaign import draw_inputs
-from hmc_jax.records import outcome_rows
+from hmc_jax.loops import settings as assemble, engine, reference as simulate
+from hmc_jax.campaign import draws as dispersions
+from hmc_jax.analysis import metrics
+from hmc_jax.models import noise
+from hmc_jax import study
+from hmc_jax.campaign.chunks import draw_inputs
+from hmc_jax.campaign.records import outcome_rows
 
 TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
 
@@ -126,7 +130,7 @@ def test_tracking_applies_only_certified_gains_and_matches_every_step(setup):
     rows_t = outcome_rows(outt, st, np.arange(3))
     rows_e = outcome_rows(out, st, np.arange(3))
     assert list(rows_t["passed"]) == list(rows_e["passed"])
-    from hmc_jax.analysis import requirement_flags
+    from hmc_jax.analysis.statistics import requirement_flags
     ft, fe = requirement_flags(rows_t, st), requirement_flags(rows_e, st)
     assert ft.equals(fe)
     for m in ("alpha_err_deg", "phi_err_deg"):  # the tracking-error metrics

@@ -1,4 +1,4 @@
-"""Tests of hmc_jax.gray_id and hmc_jax._lstsq against independent references.
+"""Tests of hmc_jax.models.gray_id and hmc_jax.models._lstsq against independent references.
 
 References: the generating parameters of noiselessly simulated data (exact recovery);
 numpy.linalg.lstsq (LAPACK gelsd, SVD-based) on matrices built here with explicit
@@ -22,8 +22,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from hmc_jax import _lstsq, gray_id  # noqa: E402
-from hmc_jax.gray_id import IdentifierConfig, Prior, identify  # noqa: E402
+from hmc_jax.models import _lstsq, gray_id  # noqa: E402
+from hmc_jax.models.gray_id import IdentifierConfig, Prior, identify  # noqa: E402
 
 # α-channel values (READING.md §2; m1, m2, Δ chosen): θ = [f1, f2, g, m1, m2, Δ], rad.
 THETA = np.array([1.9968, -1.0032, 2.4e-3, 0.003, -0.002, 1e-5])

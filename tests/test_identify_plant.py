@@ -11,9 +11,9 @@ import jax
 import numpy as np
 import pytest
 
-from hmc_jax import charmodel, gray_id, plant
-from hmc_jax.params import AeroCoeffs, PAPER_AERO_RANGES, PlantParams
-from hmc_jax.units import DEG
+from hmc_jax.models import charmodel, gray_id, plant
+from hmc_jax.models.params import AeroCoeffs, PAPER_AERO_RANGES, PlantParams
+from hmc_jax.models.units import DEG
 
 
 def _open_loop(params, n, seed):

@@ -18,7 +18,7 @@ import scipy.linalg as sla
 import jax
 import jax.numpy as jnp
 
-from hmc_jax import tracking
+from hmc_jax.models import tracking
 from hmc_jax.errors import LMIInputError
 from hmc_jax.lmi import (
     STATUS_CODES,

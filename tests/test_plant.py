@@ -1,9 +1,9 @@
-"""Tests of hmc_jax.plant, each against an independent reference.
+"""Tests of hmc_jax.models.plant, each against an independent reference.
 
 References: Euler's rigid-body equations solved directly with numpy (Stevens & Lewis,
 *Aircraft Control and Simulation*, eq. 1.7-4); scipy.integrate.solve_ivp (DOP853 at
 tight tolerance) for the integrator; the exact ZOH discretisation of the small-angle
-channel models (READING.md §2, derived in hmc_jax.charmodel) for the linearisation.
+channel models (READING.md §2, derived in hmc_jax.models.charmodel) for the linearisation.
 """
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from hmc_jax import charmodel, plant
-from hmc_jax.params import AeroCoeffs, Inertia, PAPER_AERO_RANGES, PlantParams
-from hmc_jax.units import DEG
+from hmc_jax.models import charmodel, plant
+from hmc_jax.models.params import AeroCoeffs, Inertia, PAPER_AERO_RANGES, PlantParams
+from hmc_jax.models.units import DEG
 
 T = 0.01
 

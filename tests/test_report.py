@@ -7,7 +7,7 @@ import shutil
 import pandas as pd
 import pytest
 
-from hmc_jax import analysis
+from hmc_jax.analysis import statistics as analysis
 from hmc_jax.cli import main
 
 

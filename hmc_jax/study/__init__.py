@@ -3,7 +3,7 @@
 A study describes one closed-loop scenario: which plant, the initial state and
 commands, the plant's coefficients and disturbances, the identifier and the LMI MPC
 settings. Units at this edge are the paper's: degrees, degrees per second, seconds.
-Conversion to radians happens in :mod:`hmc_jax.simulate`.
+Conversion to radians happens in :mod:`hmc_jax.loops.reference`.
 
 Monte Carlo campaigns add ``[campaign]`` (sampler, seed, draws, chunk), ``[lmi]`` (when the
 batched engine re-solves) and ``[dispersions.NAME]`` tables (docs/dispersions.md).
@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ._schema import build, spec
-from .errors import StudyError
-from .params import AERO_NAMES, PAPER_AERO_RANGES, WINGED_CONE_INERTIA
+from ..errors import StudyError
+from ..models.params import AERO_NAMES, PAPER_AERO_RANGES, WINGED_CONE_INERTIA
 
 _MID = {k: 0.5 * (lo + hi) for k, (lo, hi) in PAPER_AERO_RANGES.items()}
 
@@ -218,7 +218,7 @@ MAX_DRAWS = 2 ** 30
 
 @dataclass(frozen=True)
 class CampaignSection:
-    """How the draws of a Monte Carlo campaign are made (``hmc_jax.dispersions``)."""
+    """How the draws of a Monte Carlo campaign are made (``hmc_jax.campaign.draws``)."""
 
     sampler: str = spec("mc", choices=("mc", "lhs", "sobol", "saltelli"),
                         doc="'mc': independent uniforms per draw; 'lhs': Latin hypercube of "
@@ -345,13 +345,27 @@ def _dispersions_items(self) -> list[tuple[str, Dispersion]]:
     return [(n, getattr(self, n)) for n in DISPERSABLE if getattr(self, n) is not None]
 
 
+def _dispersions_names(self) -> tuple[str, ...]:
+    """NAME of every dispersed parameter (``fixed`` included), in DISPERSABLE order: the
+    parameter columns of a campaign's draw table."""
+    return tuple(n for n, _ in self.items())
+
+
+def _dispersions_random_names(self) -> tuple[str, ...]:
+    """NAMEs drawn at random (every dispersion but ``fixed``), in DISPERSABLE order: the
+    coordinates of a draw's unit-cube point, so column j of every sampler's design
+    (and of a Saltelli design's Sobol' analysis) is parameter ``random_names()[j]``."""
+    return tuple(n for n, d in self.items() if d.dist != "fixed")
+
+
 DispersionsSection = dataclasses.make_dataclass(
     "DispersionsSection",
     [(name, Dispersion | None, spec(None, doc=f"disperses {sec}.{key}"))
      for name, (sec, key) in DISPERSABLE.items()],
     frozen=True,
     namespace={"__post_init__": _dispersions_post_init, "check": _dispersions_check,
-               "items": _dispersions_items,
+               "items": _dispersions_items, "names": _dispersions_names,
+               "random_names": _dispersions_random_names,
                "__doc__": "``[dispersions.NAME]`` tables; absent: the study value is used "
                           "in every draw.", "__module__": __name__},
 )

@@ -24,7 +24,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from .study import Study
+from ..study import Study
 
 
 def _maxabs(s: pd.Series) -> float:

@@ -3,9 +3,9 @@
 - :func:`sample` — the draw table: one row per draw index, column ``draw`` and one
   column per dispersed parameter under its NAME, in the study's units. Row i depends
   only on the campaign (sampler, seed, the dispersions, and for ``lhs`` the design size)
-  and i, never on which other draws are sampled with it (:mod:`hmc_jax._sampling`).
+  and i, never on which other draws are sampled with it (:mod:`hmc_jax.campaign.sampling`).
 - :func:`draw_study` — the study of one draw (values substituted), for the single-run
-  reference path :func:`hmc_jax.simulate.simulate`.
+  reference path :func:`hmc_jax.loops.reference.simulate`.
 - :func:`batched_plant_params`, :func:`batch_axes`, :func:`draw_inputs` — the same
   values as PyTrees with a leading batch axis, for the vmapped engine.
 
@@ -20,11 +20,11 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from . import _sampling
-from .params import AERO_NAMES, AeroCoeffs, Inertia, PlantParams
-from .simulate import plant_params
-from .study import DISPERSABLE, MAX_DRAWS, Study
-from .units import DEG
+from . import sampling as _sampling
+from ..models.params import AERO_NAMES, AeroCoeffs, Inertia, PlantParams
+from ..loops.reference import plant_params
+from ..study import DISPERSABLE, MAX_DRAWS, Study
+from ..models.units import DEG
 
 NAMES: tuple[str, ...] = tuple(DISPERSABLE)
 _INERTIA = ("ixx", "iyy", "izz", "ixz")
@@ -36,7 +36,7 @@ _ANGLES = ("alpha", "beta", "phi")
 
 def dispersed(study: Study) -> tuple[str, ...]:
     """NAMEs the study disperses (``fixed`` included), in :data:`NAMES` order."""
-    return tuple(n for n, _ in study.dispersions.items())
+    return study.dispersions.names()
 
 
 def _indices(draws, sampler: str, total: int) -> np.ndarray:
@@ -75,7 +75,7 @@ def sample(study: Study, draws: Sequence[int] | range, *, seed: int | None = Non
         raise ValueError(f"total = {total!r}: must be an integer in [1, {MAX_DRAWS}]")
     idx = _indices(draws, camp.sampler, int(total))
     items = study.dispersions.items()
-    random_names = tuple(n for n, d in items if d.dist != "fixed")
+    random_names = study.dispersions.random_names()
     u = _sampling.unit_points(camp.sampler, int(seed), idx, random_names, int(total))
     cols = {"draw": idx}
     for name, d in items:
@@ -120,7 +120,7 @@ def batched_plant_params(study: Study, table: pd.DataFrame, *,
 
     Leaves of dispersed parameters are (B,) numpy arrays (``moment_amp``: (B, 3) when an
     amplitude is dispersed); the others are the study's values, as
-    :func:`hmc_jax.simulate.plant_params` gives them, or, with ``broadcast=True``,
+    :func:`hmc_jax.loops.reference.plant_params` gives them, or, with ``broadcast=True``,
     repeated along the batch axis too (every leaf batched: ``vmap`` with in_axes 0).
     The vmap axes of the unbroadcast form: :func:`batch_axes`.
     """

@@ -1,9 +1,9 @@
-"""Study → engine inputs: the static :class:`~hmc_jax.engine.EngineConfig`, the shared
-:class:`~hmc_jax.engine.Controls` and one :class:`~hmc_jax.engine.Draw` per study.
+"""Study → engine inputs: the static :class:`~hmc_jax.loops.engine.EngineConfig`, the shared
+:class:`~hmc_jax.loops.engine.Controls` and one :class:`~hmc_jax.loops.engine.Draw` per study.
 
 The values come from the same functions the single-run path uses
-(:func:`hmc_jax.simulate.channel_settings`, :func:`~hmc_jax.simulate.plant_params`), so
-a draw run by the engine and by :func:`hmc_jax.simulate.simulate` are the same problem.
+(:func:`hmc_jax.loops.reference.channel_settings`, :func:`~hmc_jax.loops.reference.plant_params`), so
+a draw run by the engine and by :func:`hmc_jax.loops.reference.simulate` are the same problem.
 """
 from __future__ import annotations
 
@@ -13,13 +13,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import charmodel, engine, gray_id, noise
-from .lmi import _jax_api as lmi_jax
-from .lmi._jax_ipm import IPMConfig
-from .lmi._jax_track import TrackConfig
-from .simulate import channel_settings, plant_params
-from .study import Study
-from .units import DEG
+from ..models import charmodel, gray_id, noise
+from . import engine
+from ..lmi import _jax_api as lmi_jax
+from ..lmi._jax_ipm import IPMConfig
+from ..lmi._jax_track import TrackConfig
+from .reference import channel_settings, plant_params
+from ..study import Study
+from ..models.units import DEG
 
 
 #: Interior-point budget of a cold start (the first solve of each channel): cold solves

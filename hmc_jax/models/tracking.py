@@ -8,7 +8,7 @@ Deviation coordinates ỹ = y − y_c and the integral of the error e:
 
 The third row is the characteristic model ỹ(k+1) = f1 ỹ(k) + f2 ỹ(k−1) + g δ1(k) + d(k)
 once the feedforward uc has cancelled the identified lumped disturbance and the
-command trim (f1 + f2 − 1) y_c (see :mod:`hmc_jax.compensation`); d is what is left.
+command trim (f1 + f2 − 1) y_c (see :mod:`hmc_jax.models.compensation`); d is what is left.
 The paper's own state [e, α(k), α(k+1)] with first row (0 1 0) does not integrate the
 error; this one does and is all measured.
 

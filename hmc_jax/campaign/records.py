@@ -1,8 +1,8 @@
 """Per-draw records: the engine's batched outcome → one table row per draw.
 
-Column names and definitions are those of ``metrics.json`` (:mod:`hmc_jax.metrics`),
+Column names and definitions are those of ``metrics.json`` (:mod:`hmc_jax.analysis.metrics`),
 in degrees at this edge; channels a plant does not simulate are NaN. ``passed`` is
-the conjunction of the paper's claims (:func:`hmc_jax.metrics.claims`).
+the conjunction of the paper's claims (:func:`hmc_jax.analysis.metrics.claims`).
 """
 from __future__ import annotations
 
@@ -11,9 +11,10 @@ import math
 import numpy as np
 import pandas as pd
 
-from . import engine, metrics
-from .study import Study
-from .units import RAD
+from ..loops import engine
+from ..analysis import metrics
+from ..study import Study
+from ..models.units import RAD
 
 _ANGLES = ("alpha", "beta", "phi")
 _SURF = ("da", "de", "dr")     # plant input order

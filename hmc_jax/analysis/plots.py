@@ -13,7 +13,7 @@ matplotlib.use("Agg")  # files only; no display on these machines
 import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from .study import Study  # noqa: E402
+from ..study import Study  # noqa: E402
 
 _BAND = 0.5  # the paper's tracking requirement, deg
 

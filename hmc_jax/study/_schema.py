@@ -18,7 +18,7 @@ import typing
 from dataclasses import MISSING, field
 from typing import Any
 
-from .errors import StudyError
+from ..errors import StudyError
 
 
 def spec(default=MISSING, *, factory=None, lo=None, hi=None, lo_open=False, hi_open=False,

@@ -1,6 +1,6 @@
 """Statistics of a campaign, from its per-draw table (``draws.parquet``) and study alone.
 
-Requirements (the paper's claims, :func:`hmc_jax.metrics.claims`, one column each): a
+Requirements (the paper's claims, :func:`hmc_jax.analysis.metrics.claims`, one column each): a
 draw meets a requirement when its metric is within the bound and the draw's status is
 ``ok`` (a NaN, diverged or never-certified draw fails every requirement: it is a
 result, not a gap). Plant channels a study does not simulate are left out.
@@ -35,8 +35,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from .errors import HmcError
-from .study import Study, load
+from ..errors import HmcError
+from ..study import Study, load
 
 CONFIDENCE = 0.95
 PERCENTILES = (50.0, 90.0, 99.0, 99.73)

@@ -2,7 +2,7 @@
 
 Everything comes from the folder (``draws.parquet``, ``study.toml``, ``manifest.json``
 and, for the envelopes against time, the stored ``trajectories/``) through
-:mod:`hmc_jax.analysis`. The HTML embeds its figures (PNG as base64 data URIs), so it
+:mod:`hmc_jax.analysis.statistics`. The HTML embeds its figures (PNG as base64 data URIs), so it
 opens offline as one file. An incomplete campaign is refused (exit 2) with how many
 draws are missing: a report is never built from partial data.
 """
@@ -21,7 +21,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from . import analysis  # noqa: E402
+from . import statistics as analysis  # noqa: E402
 
 ENVELOPE = (50.0, 90.0, 99.73)
 

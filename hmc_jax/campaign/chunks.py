@@ -29,9 +29,12 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from . import __version__, assemble, dispersions, engine, noise, records
-from .errors import HmcError
-from .study import Study, load
+from .. import __version__
+from ..loops import settings as assemble, engine
+from . import draws as dispersions, records
+from ..models import noise
+from ..errors import HmcError
+from ..study import Study, load
 
 
 class CampaignError(HmcError):
@@ -144,8 +147,8 @@ def run_campaign(study_path: str | Path, out: str | Path, *, draws: int | None =
     if sd < 0:
         raise CampaignError(f"--seed = {sd!r}: must be >= 0")
     if camp.sampler == "saltelli":
-        from ._sampling import saltelli_base
-        d = sum(1 for disp in study.dispersions.values() if disp.dist != "fixed")
+        from .sampling import saltelli_base
+        d = len(study.dispersions.random_names())
         try:
             saltelli_base(d, n)
         except ValueError as exc:
@@ -283,7 +286,7 @@ def replay_run(study: Study, table: pd.DataFrame, i: int, seed: int, batch_size:
     one = _element(out, j)
     row = records.outcome_rows(one, study, np.asarray([i]))
     rec = {k: v[:, j:j + 1] for k, v in out.trajectory.items()}
-    from .units import RAD
+    from ..models.units import RAD
     df = pd.DataFrame({"t_s": rec["t_s"][:, 0]})
     for j, nm in enumerate(("alpha", "beta", "phi")):
         df[f"{nm}_deg"] = rec["angles"][:, 0, j] * RAD

@@ -26,7 +26,7 @@ Equivalent inputs and their signs
 ---------------------------------
 ``α ← δe`` (+1), ``β ← δr`` (−1), ``φ ← δa`` (+1): the surface deflection is
 ``δ_surface = INPUT_SIGN[c] · u_c``. For the sideslip, β̈ ≈ kzz β̇ + (sin α kxr −
-cos α kzr) δr: with the project's positive control powers (``hmc_jax.params``) the δr
+cos α kzr) δr: with the project's positive control powers (``hmc_jax.models.params``) the δr
 coefficient is negative at small α, so the equivalent input δβ = −δr makes g2 > 0.
 """
 from __future__ import annotations
@@ -35,8 +35,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from hmc_jax.params import PlantParams
-from hmc_jax.plant import ALPHA, BETA, DELTA_A, DELTA_E, DELTA_R, PHI
+from .params import PlantParams
+from .plant import ALPHA, BETA, DELTA_A, DELTA_E, DELTA_R, PHI
 
 CHANNELS = ("alpha", "beta", "phi")
 #: State index of each channel's output angle.

@@ -68,7 +68,7 @@ from jax import lax
 
 from ._lstsq import (back_substitute, cholesky_inverse_trace_entries, cholesky_solve_entries,
                      equilibrate, householder_triangularize, triangular_cond)
-from .errors import HmcError
+from ..errors import HmcError
 
 PARAM_NAMES = ("f1", "f2", "g", "m1", "m2", "delta")
 METHODS = ("ago", "plain")

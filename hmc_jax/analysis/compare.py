@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from . import analysis
+from . import statistics as analysis
 
 ALPHA = 0.05
 

@@ -9,7 +9,7 @@ Everything here is pure JAX with no host callbacks, no Python loops over data an
 LAPACK calls (the small factorizations of the LMI solver are plain jnp), so the same
 program runs on a GPU.
 
-Per step k and channel c (the paper's Algorithm, as in :mod:`hmc_jax.controller`):
+Per step k and channel c (the paper's Algorithm, as in :mod:`hmc_jax.loops.controller`):
 identify θ̂ (once the window is full) → uc, umax = δmax − |uc| → solve the LMI at
 x(k) = [e, ỹ(k−1), ỹ(k)] (``every_step``), or reuse the last certified solution
 (``cached``) while the model parameters of θ̂ that enter the LMI (f1, f2, g) stay within
@@ -26,7 +26,7 @@ are gathered into fixed-size slices (``cache_capacity``) and solved slice by sli
 the number of re-solves instead of the batch size (fixed shapes, no host round trip).
 
 Metrics are accumulated in the scan carry (no trajectory is stored unless asked), with
-the same definitions as :mod:`hmc_jax.metrics`.
+the same definitions as :mod:`hmc_jax.analysis.metrics`.
 """
 from __future__ import annotations
 
@@ -35,11 +35,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import charmodel, compensation, gray_id, noise, plant, tracking
-from .lmi import _jax_api as lmi_jax
-from .lmi import _jax_track as lmi_track
-from .lmi._jax_problem import problem_from_arrays
-from .params import PlantParams
+from ..models import charmodel, compensation, gray_id, noise, plant, tracking
+from ..lmi import _jax_api as lmi_jax
+from ..lmi import _jax_track as lmi_track
+from ..lmi._jax_problem import problem_from_arrays
+from ..models.params import PlantParams
 
 CHANNEL_INDEX = {"alpha": 0, "beta": 1, "phi": 2}
 #: status codes of a draw (data, per element of the batch)
@@ -123,7 +123,7 @@ class Channels(NamedTuple):
 
 
 class Acc(NamedTuple):
-    """Running metrics of one draw (see hmc_jax.metrics for the definitions)."""
+    """Running metrics of one draw (see hmc_jax.analysis.metrics for the definitions)."""
 
     err_after: jnp.ndarray            # (3,) max |y − y_c| of α, β, φ after settling
     max_abs_angle: jnp.ndarray        # (3,)

@@ -5,7 +5,7 @@ returns a :class:`Run` holding the per-step record as a pandas DataFrame (degree
 this edge, with the unit in each column name) and the settings used.
 
 Plants:
-- ``nonlinear``: the 6-state attitude dynamics (:mod:`hmc_jax.plant`), all three
+- ``nonlinear``: the 6-state attitude dynamics (:mod:`hmc_jax.models.plant`), all three
   channels controlled; the pitch disturbance is the moment M2(t) (rad/s²).
 - ``characteristic``: the α channel's characteristic model itself,
   α(k+1) = f1 α(k) + f2 α(k−1) + g δe(k) + Δα(k), with Δα(k) = T²·M2(t_k): the
@@ -23,11 +23,11 @@ import jax
 import numpy as np
 import pandas as pd
 
-from . import charmodel, gray_id, noise, plant
+from ..models import charmodel, gray_id, noise, plant
 from .controller import ChannelController, ChannelSettings
-from .params import AeroCoeffs, Inertia, PlantParams
-from .study import Study
-from .units import DEG, RAD
+from ..models.params import AeroCoeffs, Inertia, PlantParams
+from ..study import Study
+from ..models.units import DEG, RAD
 
 _CROSS = {"alpha": ("beta", "phi"), "beta": ("alpha", "phi"), "phi": ("alpha", "beta")}
 _SURFACE = {"alpha": "de", "beta": "dr", "phi": "da"}

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import dispersions
-from .analysis import AnalysisError, load_campaign
-from .campaign import replay_run
+from ..campaign import draws as dispersions
+from .statistics import AnalysisError, load_campaign
+from ..campaign.chunks import replay_run
 
 #: the replayed row must reproduce every numeric metric to this absolute tolerance
 TOLERANCE = 1e-9
@@ -61,7 +61,7 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
     out.mkdir(parents=True, exist_ok=True)
     traj.to_parquet(out / "trajectory.parquet", index=False)
     if figures:
-        from .dispersions import draw_study
+        from ..campaign.draws import draw_study
         from .plots import write_figures
         result["figures"] = write_figures(traj, draw_study(study, table.iloc[int(draw)]), out)
     (out / "replay.json").write_text(json.dumps(result, indent=2, default=str) + "\n")

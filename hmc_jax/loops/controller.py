@@ -3,9 +3,9 @@
 At each sampling time k, for each channel (α/δe, β/−δr, φ/δa):
 
 1. identify θ̂(k) = [f1, f2, g, m1, m2, Δ] from the sliding window (gray 1-AGO or
-   plain least squares, :mod:`hmc_jax.gray_id`);
+   plain least squares, :mod:`hmc_jax.models.gray_id`);
 2. compensate: uc = −ĝ⁻¹(m̂1 c1 + m̂2 c2 + Δ̂ + (f̂1 + f̂2 − 1) y_c) and tighten the input
-   bound to umax = δmax − |uc| (:mod:`hmc_jax.compensation`);
+   bound to umax = δmax − |uc| (:mod:`hmc_jax.models.compensation`);
 3. solve the mixed H2/H∞ LMI of Theorem 1 for the augmented model of θ̂ at
    x(k) = [e, ỹ(k−1), ỹ(k)] (:mod:`hmc_jax.lmi`); if the step is not certified (or
    umax ≤ 0), keep the last certified gain (Theorem 2) and count a fallback;
@@ -23,7 +23,8 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from . import compensation, gray_id, lmi, tracking
+from ..models import compensation, gray_id, tracking
+from .. import lmi
 
 
 @dataclass(frozen=True)
