@@ -210,3 +210,25 @@ def test_summary_of_a_saltelli_campaign_has_sobol_indices(tmp_path):
     assert si[("alpha_err_deg", "kye")]["S1"] == pytest.approx(1.0, abs=0.05)
     assert si[("alpha_err_deg", "kye")]["ST"] == pytest.approx(1.0, abs=0.05)
     assert abs(si[("alpha_err_deg", "kyy")]["ST"]) < 0.02
+
+
+def test_identification_labels_a_held_prior_as_its_mismatch():
+    """mc_tiny holds f1, f2, g at the prior (identifier.estimate = "disturbance"): the
+    table's rows are the prior's mismatch with the true model, not an identification
+    error; with estimate = "all" they are the identification error."""
+    import dataclasses
+    st = load(TINY)
+    assert st.identifier.estimate == "disturbance"
+    df = _table(10)
+    for ch in st.channels:
+        for p, v in (("f1", 2.0), ("f2", -1.0), ("g", 2.4e-3)):
+            df[f"{ch}_{p}_hat"], df[f"{ch}_{p}_true"] = v, 1.01 * v
+    tab = analysis.identification(df, st)
+    assert len(tab) == 9 and set(tab["what"]) == {"prior (held, not identified) − true"}
+    assert tab["rel_error_median"].to_numpy() == pytest.approx(0.01 / 1.01)
+    ident_all = dataclasses.replace(st.identifier, estimate="all")
+    tab = analysis.identification(df, dataclasses.replace(st, identifier=ident_all))
+    assert set(tab["what"]) == {"identified − true"}
+    none = dataclasses.replace(st.identifier, estimate="none")
+    tab = analysis.identification(df, dataclasses.replace(st, identifier=none))
+    assert set(tab["what"]) == {"prior (held, not identified) − true"}

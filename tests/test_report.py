@@ -1,14 +1,22 @@
-"""Replay and report of a campaign folder (the tiny 6-draw campaign of conftest.py)."""
+"""Replay and report of a campaign folder (the tiny 6-draw campaign of conftest.py), and
+the report's figure rules on synthetic tables (no campaign needed)."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
+from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from hmc_jax.analysis import statistics as analysis
+from hmc_jax.analysis import report
+from hmc_jax.analysis.plots import axis_limits, off_scale_note
 from hmc_jax.cli import main
+
+TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
 
 
 def test_replay_reproduces_the_row(tiny_campaign, tmp_path, capsys):
@@ -47,6 +55,16 @@ def test_report_files_and_figures(tiny_campaign, tmp_path):
     assert req["all"]["draws"] == 6
     assert req["all"]["passed"] == int(analysis.requirement_flags(df, analysis.load_campaign(out)[1])["all"].sum())
     assert "Requirements" in md and summ["verdict"].split(" ")[0] == str(req["all"]["passed"])
+    # every figure has a caption in words, none is an internal id (dist_alpha_tracking, ...)
+    caps = re.findall(r"<figcaption>(.*?)</figcaption>", page)
+    assert len(caps) == len(summ["figures"])
+    assert not set(caps) & set(summ["figures"]) and all(len(c) > 40 for c in caps)
+    assert not any(re.fullmatch(r"[a-z_0-9]+", c) for c in caps)
+    assert "|α − αc| ≤ 0.5° after 1 s" in caps[summ["figures"].index("dist_alpha_tracking")]
+    # mc_tiny holds f1, f2, g at the prior: the section says it is the prior's mismatch
+    assert "prior (held, not identified) − true" in page and "Identification:" not in page
+    assert all(r["what"] == "prior (held, not identified) − true"
+               for r in summ["identification"])
 
 
 def test_report_refuses_an_incomplete_campaign(tiny_campaign, tmp_path, capsys):
@@ -75,7 +93,6 @@ def test_explore_notebook_runs_top_to_bottom(tiny_campaign, tmp_path, monkeypatc
     in the repository; executed here in a fresh kernel)."""
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
-    from pathlib import Path
     out, _ = tiny_campaign
     root = Path(__file__).resolve().parents[1]
     nb = nbformat.read(root / "notebooks" / "explore_dispersions.ipynb", as_version=4)
@@ -106,14 +123,56 @@ def test_report_renders_in_headless_chromium(tiny_campaign, tmp_path):
              "document.title='figures '+ok+'/'+im.length+' tables '+"
              "document.querySelectorAll('table').length;});</script>")
     (tmp_path / "probe.html").write_text(page.replace("</body>", probe + "</body>"))
+    # a screenshot of the whole page (a tall window) to look at: tmp_path/report.png
+    shot = tmp_path / "report.png"
+    res = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu",
+                          "--hide-scrollbars", "--virtual-time-budget=10000",
+                          "--window-size=1200,12000", f"--screenshot={shot}",
+                          (tmp_path / "rep" / "report.html").as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and shot.stat().st_size > 10000, res.stderr[-2000:]
     res = subprocess.run([chromium, "--headless", "--no-sandbox", "--disable-gpu",
                           "--virtual-time-budget=10000", "--dump-dom",
                           (tmp_path / "probe.html").as_uri()],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     n = page.count("data:image/png;base64,")
-    import re
     m = re.search(r"<title>figures (\d+)/(\d+) tables (\d+)</title>", res.stdout)
     assert m, res.stdout[:500]
     assert int(m.group(1)) == int(m.group(2)) == n >= 5
     assert int(m.group(3)) >= 5
+
+
+def test_axis_follows_the_data_not_the_bound():
+    """Tracking errors at 0.1° with the 0.5° bound: the axis ends near 0.1 and the bound
+    is named as off scale; a bound within the data's reach is drawn."""
+    x = 0.1 + 0.002 * np.linspace(-1, 1, 24)
+    lo, hi, on = axis_limits(x, (0.5,))
+    assert not on and lo <= x.min() and x.max() <= hi < 0.12
+    assert off_scale_note(0.5, x) == "bound 0.5 (off scale, 4.9x the largest value)"
+    assert off_scale_note(0.5, np.full(3, 0.01)) == "bound 0.5 (off scale, 50x the largest value)"
+    lo, hi, on = axis_limits(np.linspace(0.1, 0.4, 24), (0.5,))
+    assert on and lo < 0.1 and 0.5 < hi < 0.6
+    # a constant column: the value centred on an axis a quarter of it wide
+    lo, hi, on = axis_limits(np.full(6, 0.1), (0.5,))
+    assert not on and lo < 0.1 < hi < 0.12 and 0.1 - lo == pytest.approx(hi - 0.1)
+    assert axis_limits(np.full(6, 25.0), (30.0,))[2]          # 30 within 25 + 25/4·2
+    assert axis_limits(np.zeros(4))[:2] == pytest.approx((-0.55, 0.55))
+    assert axis_limits(np.array([np.nan, np.inf])) is None
+
+
+def test_distribution_figures_of_constant_and_nan_columns():
+    """One column constant, one all NaN (a plant channel nobody simulated, or every draw
+    diverged): figures and captions, no crash; the caption names the requirement."""
+    from hmc_jax.study import load
+    st = load(TINY)
+    n = 6
+    df = pd.DataFrame({"alpha_err_deg": np.full(n, 0.1), "max_abs_de_deg": np.full(n, np.nan),
+                       "max_abs_wy_deg_s": np.linspace(20, 30, n)})
+    figs = report.fig_distributions(df, st)
+    assert list(figs) == ["dist_alpha_tracking", "dist_input_de", "dist_rate_wy"]
+    cap = figs["dist_alpha_tracking"].caption
+    assert "|α − αc| ≤ 0.5° after 1 s" in cap and "off scale, 5x the largest value" in cap
+    assert "(0 finite)" in figs["dist_input_de"].caption
+    assert "no finite value" in figs["dist_input_de"].caption
+    assert all(len(f.png) > 1000 for f in figs.values())

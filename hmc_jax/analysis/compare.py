@@ -10,7 +10,6 @@ printed beside it).
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +17,8 @@ import pandas as pd
 from scipy import stats
 
 from . import statistics as analysis
+from .tables import markdown_table
+from ..files import write_json, write_text
 
 ALPHA = 0.05
 
@@ -107,17 +108,17 @@ def write_compare(dir_a, dir_b, out: str | Path | None = None) -> dict[str, Path
     out.mkdir(parents=True, exist_ok=True)
     req = pd.DataFrame(res["requirements"])
     met = pd.DataFrame(res["metrics"])
-    from .report import _md_table
     md = [f"# {res['study_a']} (A) against {res['study_b']} (B)", "",
           f"{'Paired (the same draws)' if res['paired'] else 'Independent samples'}; "
           f"differences B − A; significant: p < {ALPHA} two-sided, "
           f"{res['lines_tested']} lines, no multiplicity correction.", "",
-          "## Requirements", "", _md_table(req.drop(columns=["ci_a", "ci_b"])), "",
-          "## Metrics", "", _md_table(met), "",
+          "## Requirements", "", markdown_table(req.drop(columns=["ci_a", "ci_b"])), "",
+          "## Metrics", "", markdown_table(met), "",
           "## Identification: |estimate − true| at the end of the run", "",
-          _md_table(pd.DataFrame(res["identification"])) if res["identification"] else "(none)",
+          (markdown_table(pd.DataFrame(res["identification"])) if res["identification"]
+           else "(none)"),
           ""]
     paths = {"json": out / "compare.json", "md": out / "compare.md"}
-    paths["json"].write_text(json.dumps(res, indent=2) + "\n")
-    paths["md"].write_text("\n".join(md))
+    write_json(paths["json"], res)
+    write_text(paths["md"], "\n".join(md))
     return paths

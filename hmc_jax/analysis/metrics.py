@@ -14,6 +14,7 @@ Definitions (degrees; "after settling" means t ≥ sim.settle_s):
   bound umax ≤ 0 left nothing to solve); ``lmi_fallback_steps``: steps that used a kept
   gain. Both summed over channels and given per channel.
 - ``identified``: the final θ̂ per channel beside the true (f1, f2, g).
+- ``claims``: each requirement met or not (:func:`hmc_jax.study.requirements.claims`).
 
 Channels a plant does not simulate are reported as null.
 """
@@ -25,6 +26,7 @@ import numpy as np
 import pandas as pd
 
 from ..study import Study
+from ..study.requirements import claims
 
 
 def _maxabs(s: pd.Series) -> float:
@@ -75,25 +77,6 @@ def compute(traj: pd.DataFrame, study: Study) -> dict:
         for ch in chans}
     m["claims"] = claims(m, study)
     return _clean(m)
-
-
-def claims(m: dict, study: Study) -> dict:
-    """The paper's claims, as booleans (None where the plant does not simulate it)."""
-    tol, dmax, wmax = 0.5, study.mpc.delta_max_deg, 60.0
-
-    def le(v, b):
-        return None if v is None or (isinstance(v, float) and math.isnan(v)) else bool(v <= b)
-
-    out = {"alpha_tracking": le(m["alpha_err_deg"], tol),
-           "phi_tracking": le(m["phi_err_deg"], tol),
-           "beta_near_zero": le(m["beta_max_after_settle_deg"], tol)}
-    for s in ("de", "da", "dr"):
-        out[f"input_{s}"] = le(m[f"max_abs_{s}_deg"], dmax)
-    for w in ("wx", "wy", "wz"):
-        out[f"rate_{w}"] = le(m[f"max_abs_{w}_deg_s"], wmax)
-    out["alpha_bound"] = le(m["max_abs_alpha_deg"], study.model.alpha.angle_max_deg)
-    out["all"] = all(v for v in out.values() if v is not None)
-    return out
 
 
 def _clean(x):

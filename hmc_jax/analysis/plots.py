@@ -1,7 +1,14 @@
-"""Single-run figures (PNG), the counterparts of the paper's figures 2-11.
+"""Single-run figures (PNG), the counterparts of the paper's figures 2-11, and the axis
+rule the campaign report's figures share.
 
-Every axis is labelled with its unit and every constraint is drawn as a line: the
-±0.5° tracking band after settling, |δ| ≤ δmax, |ω| ≤ 60 °/s, the LMI angle bound.
+Every axis is labelled with its unit and every requirement of the run's plant
+(:mod:`hmc_jax.study.requirements`) is drawn from its row of the table: the tracking bands
+after settling, |δ| ≤ δmax, |ω| ≤ 60 °/s, the LMI angle bound.
+
+Axis rule (:func:`axis_limits`): an axis follows its data; a bound is drawn on it only
+when reaching it makes the axis at most twice as wide as the data (the report's
+histograms) or five times (its envelopes against time), else it is named as off scale:
+a bound far from the data would shrink them to a sliver.
 """
 from __future__ import annotations
 
@@ -11,28 +18,70 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only; no display on these machines
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from ..study import Study  # noqa: E402
+from ..study.requirements import Requirement, requirements  # noqa: E402
 
-_BAND = 0.5  # the paper's tracking requirement, deg
+
+def axis_limits(values, marks=(), *, stretch: float = 2.0, pad: float = 0.05):
+    """``(lo, hi, marks_on_scale)`` of an axis showing ``values``, or None if none is finite.
+
+    Data range [a, b] of the finite values, width w = b − a; a column whose spread is
+    below 10⁻⁹ of its size counts as constant, w = |a|/4 (1 if a = 0). The marks (bound
+    lines) are on scale when the range widened to reach them all is at most ``stretch``·w
+    wide. The limits are that widened range if so, the data range if not (a constant one
+    centred in w), padded by ``pad`` of their width on each side.
+    """
+    x = np.asarray(values, float).ravel()
+    x = x[np.isfinite(x)]
+    if not len(x):
+        return None
+    a, b = float(x.min()), float(x.max())
+    constant = b - a <= 1e-9 * max(abs(a), abs(b))
+    w = (0.25 * abs(a) if a != 0 else 1.0) if constant else b - a
+    m = np.asarray(marks, float).ravel()
+    lo, hi = (min(a, m.min()), max(b, m.max())) if len(m) else (a, b)
+    on = bool(hi - lo <= stretch * w)
+    if not on:
+        lo, hi = a, b
+    if hi - lo < w:  # a constant column: the value in an axis w wide
+        mid = 0.5 * (lo + hi)
+        lo, hi = mid - 0.5 * w, mid + 0.5 * w
+    p = pad * (hi - lo)
+    return lo - p, hi + p, on
+
+
+def off_scale_note(bound: float, values) -> str:
+    """``"bound 0.5 (off scale, 5x the largest value)"``: a bound :func:`axis_limits` left out."""
+    x = np.abs(np.asarray(values, float))
+    big = float(np.max(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
+    if not big > 0:
+        return f"bound {bound:g} (off scale; every value is 0)"
+    ratio = bound / big
+    times = f"{ratio:.0f}" if ratio >= 10 else f"{ratio:.2g}"
+    return f"bound {bound:g} (off scale, {times}x the largest value)"
 
 
 def _title(base: str, fig: int) -> str:
     return f"{base} (cf. paper Fig. {fig})" if fig else base
 
 
-def _limits(ax, bound, label):
-    ax.axhline(bound, color="r", ls="--", lw=1, label=label)
-    ax.axhline(-bound, color="r", ls="--", lw=1)
+def _limits(ax, r: Requirement, label=None):
+    ax.axhline(r.bound, color="r", ls="--", lw=1, label=label or r.text)
+    ax.axhline(-r.bound, color="r", ls="--", lw=1)
 
 
-def _tracking(ax, t, y, yc, settle, name, unit="deg"):
-    ax.plot(t, y, label=f"{name}")
-    ax.plot(t, yc, "k:", label=f"{name} command")
-    after = t >= settle
-    ax.fill_between(t[after], (yc - _BAND)[after], (yc + _BAND)[after], color="g", alpha=0.15,
-                    label=f"±{_BAND}° requirement after {settle:g} s")
+def _tracking(ax, t, traj, r: Requirement, command, settle, name, unit="deg"):
+    """The signal and its command, with the requirement's band (about the command for
+    tracking, about 0 for |signal| ≤ bound) after settling."""
+    ax.plot(t, traj[r.signal].to_numpy(), label=f"{name}")
+    ax.plot(t, traj[command].to_numpy(), "k:", label=f"{name} command")
+    centre = traj[r.reference].to_numpy() if r.reference else np.zeros_like(t)
+    after = t >= settle if r.after_settle else np.ones_like(t, bool)
+    ax.fill_between(t[after], (centre - r.bound)[after], (centre + r.bound)[after],
+                    color="g", alpha=0.15, label=f"requirement {r.text}")
     ax.set_xlabel("time t [s]")
     ax.set_ylabel(f"{name} [{unit}]")
 
@@ -43,7 +92,7 @@ def write_figures(traj: pd.DataFrame, study: Study, out: Path) -> list[str]:
     t = traj["t_s"].to_numpy()
     figs = study.figures
     nonlinear = study.sim.plant == "nonlinear"
-    dmax = study.mpc.delta_max_deg
+    reqs = {r.name: r for r in requirements(study)}
     written = []
 
     def save(fig, name):
@@ -53,11 +102,11 @@ def write_figures(traj: pd.DataFrame, study: Study, out: Path) -> list[str]:
         written.append(name)
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    _tracking(ax, t, traj["alpha_deg"].to_numpy(), traj["alpha_cmd_deg"].to_numpy(),
-              study.sim.settle_s, "angle of attack α")
-    amax = study.model.alpha.angle_max_deg
+    _tracking(ax, t, traj, reqs["alpha_tracking"], "alpha_cmd_deg", study.sim.settle_s,
+              "angle of attack α")
+    amax = reqs["alpha_bound"].bound
     if study.mpc.output_bounds:
-        _limits(ax, amax, f"|α| ≤ {amax:g}° (LMI bound)")
+        _limits(ax, reqs["alpha_bound"], f"{reqs['alpha_bound'].text} (LMI bound)")
     top = amax + 0.5 if study.mpc.output_bounds else traj["alpha_deg"].max() + 0.5
     ax.set_ylim(min(-0.5, traj["alpha_deg"].min() - 0.5), max(top, traj["alpha_deg"].max() + 0.5))
     ax.set_title(_title("Angle-of-attack tracking", figs.alpha_tracking))
@@ -71,7 +120,7 @@ def write_figures(traj: pd.DataFrame, study: Study, out: Path) -> list[str]:
     for ax, (s, label) in zip(axs[:, 0], surfaces):
         ax.plot(t, traj[f"{s}_cmd_deg"], lw=1, label="commanded")
         ax.plot(t, traj[f"{s}_deg"], lw=1, ls="--", label="applied (saturated)")
-        _limits(ax, dmax, f"|δ| ≤ {dmax:g}°")
+        _limits(ax, reqs[f"input_{s}"])
         ax.set_ylabel(f"{label} [deg]")
         ax.legend(fontsize=8)
     axs[-1, 0].set_xlabel("time t [s]")
@@ -84,7 +133,7 @@ def write_figures(traj: pd.DataFrame, study: Study, out: Path) -> list[str]:
                             squeeze=False, sharex=True)
     for ax, (w, label) in zip(axs[:, 0], rates):
         ax.plot(t, traj[f"{w}_deg_s"], lw=1, label=label if nonlinear else "(α(k) − α(k−1))/T")
-        _limits(ax, 60.0, "|ω| ≤ 60 °/s")
+        _limits(ax, reqs[f"rate_{w}"])
         ax.set_ylabel(f"{label} [deg/s]")
         ax.legend(fontsize=8)
     axs[-1, 0].set_xlabel("time t [s]")
@@ -93,12 +142,12 @@ def write_figures(traj: pd.DataFrame, study: Study, out: Path) -> list[str]:
 
     if nonlinear:
         fig, axs = plt.subplots(2, 1, figsize=(7, 5.6), sharex=True)
-        _tracking(axs[0], t, traj["beta_deg"].to_numpy(), traj["beta_cmd_deg"].to_numpy(),
-                  study.sim.settle_s, "sideslip β")
+        _tracking(axs[0], t, traj, reqs["beta_near_zero"], "beta_cmd_deg", study.sim.settle_s,
+                  "sideslip β")
         axs[0].set_title(_title("Sideslip angle", figs.sideslip))
         axs[0].legend(fontsize=8)
-        _tracking(axs[1], t, traj["phi_deg"].to_numpy(), traj["phi_cmd_deg"].to_numpy(),
-                  study.sim.settle_s, "roll angle φ")
+        _tracking(axs[1], t, traj, reqs["phi_tracking"], "phi_cmd_deg", study.sim.settle_s,
+                  "roll angle φ")
         axs[1].legend(fontsize=8)
         save(fig, "sideslip_roll.png")
 

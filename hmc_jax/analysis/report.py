@@ -2,17 +2,20 @@
 
 Everything comes from the folder (``draws.parquet``, ``study.toml``, ``manifest.json``
 and, for the envelopes against time, the stored ``trajectories/``) through
-:mod:`hmc_jax.analysis.statistics`. The HTML embeds its figures (PNG as base64 data URIs), so it
-opens offline as one file. An incomplete campaign is refused (exit 2) with how many
-draws are missing: a report is never built from partial data.
+:mod:`hmc_jax.analysis.statistics`; bounds and wording from the requirement table
+(:mod:`hmc_jax.study.requirements`). The HTML embeds its figures (PNG as base64 data URIs),
+so it opens offline as one file; each has a caption in words, and its axes follow the data
+(a bound far from them is named as off scale, :func:`hmc_jax.analysis.plots.axis_limits`).
+An incomplete campaign is refused (exit 2) with how many draws are missing: a report is
+never built from partial data.
 """
 from __future__ import annotations
 
 import base64
 import html
 import io
-import json
 from pathlib import Path
+from typing import NamedTuple
 
 import matplotlib
 
@@ -22,8 +25,17 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from . import statistics as analysis  # noqa: E402
+from .plots import axis_limits, off_scale_note  # noqa: E402
+from .tables import html_table, markdown_table  # noqa: E402
+from ..files import write_json, write_text  # noqa: E402
+from ..study.requirements import requirements  # noqa: E402
 
 ENVELOPE = (50.0, 90.0, 99.73)
+
+
+class Figure(NamedTuple):
+    png: str      # base64 PNG
+    caption: str  # what it shows, in words (the HTML's figcaption and the Markdown list)
 
 
 def _png(fig) -> str:
@@ -33,52 +45,53 @@ def _png(fig) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def _fmt(v, digits=4):
-    if v is None or (isinstance(v, float) and not np.isfinite(v)):
-        return "—"
-    if isinstance(v, float):
-        return f"{v:.{digits}g}"
-    return str(v)
-
-
-def _md_table(df: pd.DataFrame) -> str:
-    cols = list(df.columns)
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for _, r in df.iterrows():
-        lines.append("| " + " | ".join(_fmt(r[c]) for c in cols) + " |")
-    return "\n".join(lines)
-
-
-def _html_table(df: pd.DataFrame) -> str:
-    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in df.columns)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(_fmt(r[c]))}</td>" for c in df.columns)
-                   + "</tr>" for _, r in df.iterrows())
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
-
-
 # ----------------------------------------------------------------------------- figures
-def fig_distributions(df, study) -> dict[str, str]:
-    """Histogram and empirical CDF of each requirement's metric, with its bound."""
+def fig_distributions(df, study) -> dict[str, Figure]:
+    """Histogram and empirical CDF of each requirement's metric; the x axis follows the
+    data and the bound is drawn only where :func:`~hmc_jax.analysis.plots.axis_limits`
+    finds it on scale (else the legend says how far off)."""
     out = {}
-    for r in analysis.requirements(study):
+    for r in requirements(study):
         if r.column not in df.columns:
             continue
         x = df[r.column].to_numpy(float)
         x = x[np.isfinite(x)]
+        lim = axis_limits(x, (r.bound,))
         fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3))
-        a1.hist(x, bins=40, color="C0")
-        a1.axvline(r.bound, color="r", ls="--", label=f"bound {r.bound:g}")
-        a1.set_xlabel(r.column)
+        xlabel = f"{r.quantity} [{r.unit}]"
+        if lim is None:
+            note = f"no finite value in {len(df)} draws"
+            for ax in (a1, a2):
+                ax.text(0.5, 0.5, note, ha="center", va="center", transform=ax.transAxes)
+                ax.set_xlabel(xlabel)
+        else:
+            lo, hi, on = lim
+            k = int(np.clip(np.ceil(2 * len(x) ** (1 / 3)), 5, 40))  # Rice rule
+            # bins of the data's spread, never thinner than 1/30 of the axis (a sliver)
+            width = max(np.ptp(x) / k, (hi - lo) / 30)
+            a1.hist(x, bins=np.arange(lo, hi + width, width), color="C0", edgecolor="white")
+            xs = np.sort(x)
+            a2.step(xs, np.arange(1, len(xs) + 1) / len(xs), where="post")
+            if on:
+                note = f"bound {r.bound:g}"
+                for ax in (a1, a2):
+                    ax.axvline(r.bound, color="r", ls="--", label=note)
+            else:
+                note = off_scale_note(r.bound, x)
+                a1.plot([], [], " ", label=note)  # a legend line without a mark
+            for ax in (a1, a2):
+                ax.set_xlim(lo, hi)
+                ax.set_xlabel(xlabel)
+                ax.locator_params(axis="x", nbins=5)  # long tick labels must not overlap
+            a1.legend(fontsize=8)
         a1.set_ylabel("draws")
-        a1.legend()
-        xs = np.sort(x)
-        a2.step(xs, np.arange(1, len(xs) + 1) / max(len(xs), 1), where="post")
-        a2.axvline(r.bound, color="r", ls="--")
-        a2.set_xlabel(r.column)
         a2.set_ylabel("empirical CDF")
-        fig.suptitle(r.text)
+        fig.suptitle(f"{r.name}: {r.text}")
         fig.tight_layout()
-        out[f"dist_{r.name}"] = _png(fig)
+        caption = (f"Distribution over the {len(df)} draws ({len(x)} finite) of the {r.quantity} "
+                   f"({r.column}): histogram and empirical CDF. Requirement {r.name}: "
+                   f"{r.text}; {note}; the paper: {r.paper}.")
+        out[f"dist_{r.name}"] = Figure(_png(fig), caption)
     return out
 
 
@@ -100,49 +113,69 @@ def fig_scatter(df, flags, params, metric, bound) -> str | None:
     if len(params) < 2 or metric not in df.columns:
         return None
     fail = ~flags["all"].to_numpy()
+    lim = axis_limits(df[metric], (bound,))
     fig, axs = plt.subplots(1, len(params), figsize=(4.5 * len(params), 3.5))
     for ax, p in zip(np.atleast_1d(axs), params):
         ax.scatter(df.loc[~fail, p], df.loc[~fail, metric], s=8, label="passed every requirement")
         ax.scatter(df.loc[fail, p], df.loc[fail, metric], s=14, c="r", marker="x", label="failed")
-        ax.axhline(bound, color="r", ls="--", lw=1)
+        if lim is not None and lim[2]:
+            ax.axhline(bound, color="r", ls="--", lw=1)
+        if lim is not None:
+            ax.set_ylim(lim[0], lim[1])
         ax.set_xlabel(p)
         ax.set_ylabel(metric)
-    np.atleast_1d(axs)[0].legend()
+    if lim is not None and not lim[2]:
+        np.atleast_1d(axs)[0].plot([], [], " ", label=off_scale_note(bound, df[metric]))
+    np.atleast_1d(axs)[0].legend(fontsize=8)
     fig.tight_layout()
     return _png(fig)
 
 
-def _envelope_signals(study):
-    sig = [("alpha_deg", "α [deg]", None), ("de_cmd_deg", "δe commanded [deg]", study.mpc.delta_max_deg),
-           ("wy_deg_s", "ωy [deg/s]", 60.0)]
-    if study.sim.plant == "nonlinear":
-        sig += [("beta_deg", "β [deg]", None), ("phi_deg", "φ [deg]", None),
-                ("da_cmd_deg", "δa commanded [deg]", study.mpc.delta_max_deg),
-                ("dr_cmd_deg", "δr commanded [deg]", study.mpc.delta_max_deg),
-                ("wx_deg_s", "ωx [deg/s]", 60.0), ("wz_deg_s", "ωz [deg/s]", 60.0)]
-    return sig
+def envelope_signals(study) -> list[tuple[str, str, list]]:
+    """``(signal column, axis label, requirements on it)`` for each trajectory signal a
+    requirement of the study's plant constrains, in the table's order."""
+    out: dict[str, tuple[str, str, list]] = {}
+    for r in requirements(study):
+        out.setdefault(r.signal, (r.signal, f"{r.signal_label} [{r.unit}]", []))[2].append(r)
+    return list(out.values())
 
 
 def fig_envelopes(trajs: list[pd.DataFrame], study) -> str | None:
-    """Percentile envelopes (median, 90 %, 99.73 % of |·| bands) against time."""
+    """Percentile envelopes (median, 90 %, 99.73 % of |·| bands) against time, with each
+    requirement on the signal: the tracking band about the median command after
+    settling, ± bound lines; one that would flatten the signal (more than 5x its
+    range, :func:`~hmc_jax.analysis.plots.axis_limits`) is named as off scale."""
     if not trajs:
         return None
-    sig = _envelope_signals(study)
+    sig = envelope_signals(study)
     t = trajs[0]["t_s"].to_numpy()
     fig, axs = plt.subplots(len(sig), 1, figsize=(8, 2.0 * len(sig)), sharex=True)
-    for ax, (col, label, bound) in zip(np.atleast_1d(axs), sig):
+    for ax, (col, label, reqs) in zip(np.atleast_1d(axs), sig):
         Y = np.stack([tr[col].to_numpy() for tr in trajs])
         ax.plot(t, np.percentile(Y, 50, axis=0), "k", lw=1, label="median")
         for p, a in ((90.0, 0.35), (99.73, 0.15)):
             lo, hi = np.percentile(Y, [(100 - p) / 2, 100 - (100 - p) / 2], axis=0)
             ax.fill_between(t, lo, hi, color="C0", alpha=a, label=f"central {p:g} %")
-        if bound is not None:
-            ax.axhline(bound, color="r", ls="--", lw=1)
-            ax.axhline(-bound, color="r", ls="--", lw=1)
+        notes = []
+        for r in reqs:
+            after = t >= study.sim.settle_s if r.after_settle else np.ones_like(t, bool)
+            centre = (np.median(np.stack([tr[r.reference].to_numpy() for tr in trajs]), axis=0)
+                      if r.reference else np.zeros_like(t))
+            band = (centre - r.bound)[after], (centre + r.bound)[after]
+            lim = axis_limits(Y, np.concatenate(band), stretch=5.0)
+            if lim is None or not lim[2]:
+                notes.append(f"{r.text}: off scale")
+            elif r.reference or r.after_settle:
+                ax.fill_between(t[after], *band, color="g", alpha=0.15)
+                notes.append(f"{r.text}: green band")
+            else:
+                ax.axhline(r.bound, color="r", ls="--", lw=1)
+                ax.axhline(-r.bound, color="r", ls="--", lw=1)
+                notes.append(f"{r.text}: dashed")
+        ax.set_title("; ".join(notes), fontsize=8, loc="left")
         ax.set_ylabel(label)
     np.atleast_1d(axs)[0].legend(fontsize=7, loc="upper right")
     np.atleast_1d(axs)[-1].set_xlabel("time t [s]")
-    fig.suptitle(f"{len(trajs)} stored trajectories")
     fig.tight_layout()
     return _png(fig)
 
@@ -157,26 +190,40 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     flags = analysis.requirement_flags(df, study)
     req = pd.DataFrame(summ["requirements"])
     sens = pd.DataFrame(summ["sensitivity"])
-    params = summ["dispersed"]
     top = summ["top_sensitivities"]
 
     # the weakest requirement: lowest pass rate, then the worst value closest to its bound
     per = req[req["requirement"] != "all"]
     worst_req = (per.sort_values(["pass_rate", "worst_over_bound"], ascending=[True, False])
                  .iloc[0]["requirement"] if len(per) else None)
-    reqs = {r.name: r for r in analysis.requirements(study)}
-    figs: dict[str, str | None] = {}
+    reqs = {r.name: r for r in requirements(study)}
+    figs: dict[str, Figure | None] = {}
     figs.update(fig_distributions(df, study))
-    figs["sensitivity_failure"] = fig_sensitivity(sens, "failure") if len(sens) else None
+    if len(sens):
+        figs["sensitivity_failure"] = _figure(
+            fig_sensitivity(sens, "failure"),
+            "Partial rank correlation (PRCC) of each dispersed parameter with failure "
+            "(1 where a draw failed any requirement): which parameters drive failures.")
     if worst_req is not None and len(sens):
-        figs["sensitivity_worst"] = fig_sensitivity(sens, reqs[worst_req].column)
-        s = sens[sens["output"] == reqs[worst_req].column].dropna(subset=["prcc"])
+        w = reqs[worst_req]
+        figs["sensitivity_worst"] = _figure(
+            fig_sensitivity(sens, w.column),
+            f"PRCC of each dispersed parameter with the {w.quantity} ({w.column}), the metric "
+            f"of the weakest requirement {w.name}: {w.text}.")
+        s = sens[sens["output"] == w.column].dropna(subset=["prcc"])
         strongest = list(s.reindex(s["prcc"].abs().sort_values(ascending=False).index)
                          ["parameter"][:2])
-        figs["scatter"] = fig_scatter(df, flags, strongest, reqs[worst_req].column,
-                                      reqs[worst_req].bound)
+        figs["scatter"] = _figure(
+            fig_scatter(df, flags, strongest, w.column, w.bound),
+            f"{w.column} of every draw against the parameters it is most sensitive to "
+            f"({', '.join(strongest)}); red crosses: draws that failed a requirement; the "
+            f"bound of {w.name} ({w.text}) dashed where on scale.")
     trajs = [pd.read_parquet(f) for f in sorted((folder / "trajectories").glob("draw-*.parquet"))]
-    figs["envelopes"] = fig_envelopes(trajs, study)
+    figs["envelopes"] = _figure(
+        fig_envelopes(trajs, study),
+        f"Envelopes against time of the {len(trajs)} stored trajectories: median and central "
+        "90 % and 99.73 % bands of each signal a requirement constrains; the requirements "
+        "over each panel (tracking bands after settling in green, amplitude bounds dashed).")
     figs = {k: v for k, v in figs.items() if v is not None}
 
     all_row = req[req["requirement"] == "all"].iloc[0]
@@ -209,6 +256,15 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
              f"{summ['zero_failure_draws_95_95']}.",
              "A draw whose status is not ok (non-finite, diverged, never certified) fails every "
              "requirement."]
+    estimate = study.identifier.estimate
+    if estimate == "all":
+        ident_title = "Identification: final estimate against the true characteristic model"
+    else:
+        ident_title = ("Characteristic model: the prior (f1, f2, g held, not identified) "
+                       "against the true model")
+        notes.append(f"identifier.estimate = {estimate!r}: f1, f2 and g are held at the prior "
+                     "(model.<channel>), so the characteristic-model table shows the prior's "
+                     "mismatch with the true model, not an identification error.")
     if not trajs:
         notes.append("No trajectories stored: rerun the campaign command with "
                      "--trajectories I,J,... for the envelopes against time.")
@@ -216,36 +272,41 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
         ("Status of the draws", status), ("Requirements", req_show),
         ("Percentiles and 95 % upper tolerance bounds", pct),
         ("LMI health (shares of channel-steps)", health),
-        ("Identification: final estimate against the true characteristic model", ident),
+        (ident_title, ident),
         ("Worst draws", worst),
     ]
     out.mkdir(parents=True, exist_ok=True)
     md = [f"# Robustness report: {study.study.name}", "", f"**{verdict}**", ""]
     md += [f"- {n}" for n in notes] + [""]
     for title, tab in sections:
-        md += [f"## {title}", "", _md_table(tab) if len(tab) else "(none)", ""]
-    md += ["## Figures", "", "See report.html (figures embedded): " + ", ".join(figs), ""]
+        md += [f"## {title}", "", markdown_table(tab) if len(tab) else "(none)", ""]
+    md += ["## Figures", "", "Embedded in report.html:", ""]
+    md += [f"- {f.caption}" for f in figs.values()] + [""]
     body = [f"<h1>Robustness report: {html.escape(study.study.name)}</h1>",
             f"<p class='verdict'><b>{html.escape(verdict)}</b></p>",
             "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>"]
     for title, tab in sections:
-        body += [f"<h2>{html.escape(title)}</h2>", _html_table(tab) if len(tab) else "<p>(none)</p>"]
+        body += [f"<h2>{html.escape(title)}</h2>", html_table(tab) if len(tab) else "<p>(none)</p>"]
     body.append("<h2>Figures</h2>")
-    for name, b64 in figs.items():
-        body.append(f"<figure id='{name}'><img alt='{name}' src='data:image/png;base64,{b64}'/>"
-                    f"<figcaption>{html.escape(name)}</figcaption></figure>")
+    for name, f in figs.items():
+        cap = html.escape(f.caption, quote=True)
+        body.append(f"<figure id='{name}'><img alt=\"{cap}\" src='data:image/png;base64,{f.png}'/>"
+                    f"<figcaption>{cap}</figcaption></figure>")
     css = ("body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:"
            "collapse;font-size:12px}td,th{border:1px solid #ccc;padding:2px 6px}"
-           ".verdict{font-size:15px}img{max-width:100%}")
+           ".verdict{font-size:15px}img{max-width:100%}figure{margin:1.5em 0}"
+           "figcaption{font-size:13px;color:#333;max-width:900px}")
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(study.study.name)}"
             f" robustness report</title><style>{css}</style></head><body>{''.join(body)}"
             "</body></html>")
     paths = {"html": out / "report.html", "md": out / "report.md", "json": out / "summary.json"}
     summ["verdict"] = verdict
     summ["figures"] = list(figs)
-    for key, text in (("html", page), ("md", "\n".join(md)),
-                      ("json", json.dumps(summ, indent=2, default=str) + "\n")):
-        tmp = paths[key].with_suffix(paths[key].suffix + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(paths[key])
+    write_text(paths["html"], page)
+    write_text(paths["md"], "\n".join(md))
+    write_json(paths["json"], summ)
     return paths
+
+
+def _figure(png: str | None, caption: str) -> Figure | None:
+    return None if png is None else Figure(png, caption)

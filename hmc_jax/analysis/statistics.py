@@ -1,6 +1,6 @@
 """Statistics of a campaign, from its per-draw table (``draws.parquet``) and study alone.
 
-Requirements (the paper's claims, :func:`hmc_jax.analysis.metrics.claims`, one column each): a
+Requirements (the table of :mod:`hmc_jax.study.requirements`, one column each): a
 draw meets a requirement when its metric is within the bound and the draw's status is
 ``ok`` (a NaN, diverged or never-certified draw fails every requirement: it is a
 result, not a gap). Plant channels a study does not simulate are left out.
@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +36,7 @@ from scipy import stats
 
 from ..errors import HmcError
 from ..study import Study, load
+from ..study.requirements import Requirement, requirements
 
 CONFIDENCE = 0.95
 PERCENTILES = (50.0, 90.0, 99.0, 99.73)
@@ -48,39 +48,6 @@ REQUIRED_COLUMNS = ("draw", "seed", "status", "passed", "alpha_err_deg", "max_ab
 
 class AnalysisError(HmcError):
     """A folder or table that cannot be analysed (exit 2)."""
-
-
-@dataclass(frozen=True)
-class Requirement:
-    name: str
-    column: str
-    bound: float
-    text: str
-
-
-def requirements(study: Study) -> list[Requirement]:
-    """The paper's claims as (name, metric column, upper bound), for the study's plant."""
-    dmax, tol, wmax = study.mpc.delta_max_deg, 0.5, 60.0
-    reqs = [Requirement("alpha_tracking", "alpha_err_deg", tol,
-                        f"|α − αc| ≤ {tol:g}° after {study.sim.settle_s:g} s")]
-    nonlinear = study.sim.plant == "nonlinear"
-    if nonlinear:
-        reqs += [Requirement("phi_tracking", "phi_err_deg", tol,
-                             f"|φ − φc| ≤ {tol:g}° after {study.sim.settle_s:g} s"),
-                 Requirement("beta_near_zero", "beta_max_after_settle_deg", tol,
-                             f"|β| ≤ {tol:g}° after {study.sim.settle_s:g} s")]
-    for s, nm in (("de", "δe"), ("da", "δa"), ("dr", "δr")):
-        if nonlinear or s == "de":
-            reqs.append(Requirement(f"input_{s}", f"max_abs_{s}_deg", dmax,
-                                    f"commanded |{nm}| ≤ {dmax:g}°"))
-    for w, nm in (("wx", "ωx"), ("wy", "ωy"), ("wz", "ωz")):
-        if nonlinear or w == "wy":
-            reqs.append(Requirement(f"rate_{w}", f"max_abs_{w}_deg_s", wmax,
-                                    f"|{nm}| ≤ {wmax:g} °/s"))
-    amax = study.model.alpha.angle_max_deg
-    if amax is not None:
-        reqs.append(Requirement("alpha_bound", "max_abs_alpha_deg", amax, f"|α| ≤ {amax:g}°"))
-    return reqs
 
 
 # ----------------------------------------------------------------------------- loading
@@ -245,7 +212,12 @@ def lmi_health(df: pd.DataFrame, study: Study) -> pd.DataFrame:
 
 
 def identification(df: pd.DataFrame, study: Study) -> pd.DataFrame:
-    """Final identified (f1, f2, g) against the true characteristic model, per channel."""
+    """Final (f1, f2, g) of the controller's model against the true characteristic model,
+    per channel. ``what`` says which model that is: "identified − true" when the study
+    identifies them (``identifier.estimate = "all"``), else the prior's mismatch, "prior
+    (held, not identified) − true" (``"disturbance"`` and ``"none"`` hold f1, f2, g)."""
+    what = ("identified − true" if study.identifier.estimate == "all"
+            else "prior (held, not identified) − true")
     out = []
     for ch in study.channels:
         for p in ("f1", "f2", "g"):
@@ -254,7 +226,8 @@ def identification(df: pd.DataFrame, study: Study) -> pd.DataFrame:
                 continue
             e = (df[h] - df[t]).to_numpy(float)
             rel = np.abs(e) / np.maximum(np.abs(df[t].to_numpy(float)), 1e-300)
-            out.append({"channel": ch, "parameter": p, "error_median": float(np.nanmedian(e)),
+            out.append({"channel": ch, "parameter": p, "what": what,
+                        "error_median": float(np.nanmedian(e)),
                         "abs_error_p90": float(np.nanpercentile(np.abs(e), 90)),
                         "rel_error_median": float(np.nanmedian(rel)),
                         "rel_error_max": float(np.nanmax(rel))})

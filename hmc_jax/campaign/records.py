@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from ..loops import engine
-from ..analysis import metrics
+from ..study.requirements import claims
 from ..study import Study
 from ..models.units import RAD
 
@@ -58,7 +58,7 @@ def outcome_rows(out: engine.Outcome, study: Study, draws: np.ndarray) -> pd.Dat
             for p, name in enumerate(("f1", "f2", "g")):
                 r[f"{ch}_{name}_true"] = float(out.truth[i][c][p])
         m = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()}
-        cl = metrics.claims(m, study)
+        cl = claims(m, study)
         r["passed"] = bool(cl["all"]) and r["status"] == "ok"
         rows.append(r)
     return pd.DataFrame(rows)
