@@ -44,7 +44,7 @@ from hmc_jax.lmi import (
     robust_gain,
     symmetrise,
 )
-from hmc_jax.lmi import _jax_batch
+from hmc_jax.lmi.pieces import TRACE_COUNT
 
 DEG = np.pi / 180.0
 T = 0.01
@@ -296,7 +296,7 @@ def run(n: int, seed: int, unroll: bool) -> dict:
         "time_jax_first_call_s (compile + solve)": t_first,
         "time_jax_compile_s (first - second call)": t_first - t_cold,
         "time_jax_warm_first_call_s": t_warm_first,
-        "jax_traces": dict(_jax_batch.TRACE_COUNT),
+        "jax_traces": dict(TRACE_COUNT),
     })
     # --- the verdict (the criteria of issue 3, K restated where K is determined)
     # Clarabel's "uncertified" (its point fails the eigenvalue check) and "solver_error"

@@ -38,10 +38,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import hmc_jax  # noqa: F401,E402  (float64)
 from crossval_lmi import WU, WX, draw, kw_of, next_state  # noqa: E402
-from hmc_jax.lmi import _jax_api as api, _jax_ipm as ipm, _jax_track as trk  # noqa: E402
-from hmc_jax.lmi import _jax_linalg as la  # noqa: E402
-from hmc_jax.lmi._jax_problem import (affine_blocks, barrier_parameter, evaluate,  # noqa: E402
-                                      normalise, problem_from_arrays, structure)
+from hmc_jax import lmi  # noqa: E402
+from hmc_jax.lmi import pieces as P  # noqa: E402
+from hmc_jax.lmi.pieces import (affine_blocks, barrier_parameter, evaluate,  # noqa: E402
+                                normalise, structure)
+from hmc_jax.lmi import problem_from_arrays  # noqa: E402
 
 
 def main(argv=None):
@@ -51,7 +52,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
     inst = draw(args.n, seed=0, infeasible_frac=0.0)
-    cfg = api.JaxConfig(ipm=ipm.IPMConfig(max_iter=16, cold_iter=30, unroll=True))
+    cfg = lmi.JaxConfig(ipm=lmi.IPMConfig(max_iter=16, cold_iter=30, unroll=True))
 
     def prob(A, B, x, umax, ymax):
         kw = kw_of({"umax": umax, "ymax": ymax})
@@ -59,9 +60,9 @@ def main(argv=None):
         return problem_from_arrays(A[None], B[None], x, WX, WU, **kw)
 
     args_of = lambda d: tuple(jnp.asarray(d[k]) for k in ("A", "B", "x", "umax", "ymax"))  # noqa: E731
-    w0 = api.warm_init(prob(*(a[0] for a in args_of(inst))))
+    w0 = lmi.jax_warm_init(prob(*(a[0] for a in args_of(inst))))
     W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (args.n,) + v.shape), w0)
-    solve = jax.jit(jax.vmap(lambda A, B, x, u, y, w: api.solve(prob(A, B, x, u, y), w, cfg)))
+    solve = jax.jit(jax.vmap(lambda A, B, x, u, y, w: lmi.jax_solve(prob(A, B, x, u, y), w, cfg)))
     res, W1 = solve(*args_of(inst), W)
     nxt = next_state(inst, np.asarray(res.K), np.random.default_rng(1))
     a2 = args_of(nxt)
@@ -84,14 +85,14 @@ def main(argv=None):
         if which == "blocks":
             return groups
         if which == "cert":
-            return api.certificate_jax(st, data, api._warm_point(st, p, w, s, wt)[0],
+            return P.certificate_jax(st, data, P.warm_point(st, p, w, s, wt)[0],
                                        cfg.ipm.jacobi_sweeps)[1]
-        v0, ok = api._warm_point(st, p, w, s, wt)
-        Z0 = api._rescale_dual(groups, w.Z, jnp.where(ok, w.s, s) / s)
-        state = ipm.init_state(groups, v0, ok, Z0, ok, cfg.ipm, st.a_index)
+        v0, ok = P.warm_point(st, p, w, s, wt)
+        Z0 = P.rescale_dual(groups, w.Z, jnp.where(ok, w.s, s) / s)
+        state = P.ipm_init_state(groups, v0, ok, Z0, ok, cfg.ipm, st.a_index)
         if which == "init":
             return state
-        return ipm.step(groups, state, cfg.ipm, barrier_parameter(groups), st.a_index)
+        return P.ipm_step(groups, state, cfg.ipm, barrier_parameter(groups), st.a_index)
 
     out = {"instances": args.n, "device": str(jax.devices()[0]),
            "cold_certified_share": float(np.mean(np.asarray(res.status) == 0))}
@@ -103,19 +104,19 @@ def main(argv=None):
     out["warm_iterations_mean"] = float(np.mean(np.asarray(resw.iterations)))
 
     # the path-following step and its pieces
-    tc = trk.TrackConfig(margin=cfg.ipm.margin, unroll=True)
-    T1 = jax.jit(jax.vmap(lambda A, B, x, u, y, w: trk.from_warm(prob(A, B, x, u, y), w, tc)))(
+    tc = lmi.TrackConfig(margin=cfg.ipm.margin, unroll=True)
+    T1 = jax.jit(jax.vmap(lambda A, B, x, u, y, w: lmi.track_from_warm(prob(A, B, x, u, y), w, tc)))(
         *args_of(inst), W1)
     V = jax.vmap
     out["us_per_instance_track_step"] = timeit(jax.jit(V(
-        lambda A, B, x, u, y, t: trk.step(prob(A, B, x, u, y), t, tc))), *a2, T1)
+        lambda A, B, x, u, y, t: lmi.track_step(prob(A, B, x, u, y), t, tc))), *a2, T1)
 
     def point(A, B, x, u, y, t):
         p = prob(A, B, x, u, y)
         st = structure(p)
         data, s, wt = normalise(p)
         groups, _ = affine_blocks(st, data, tc.margin)
-        return groups, api._normalised_point(st, p, t.Q, t.Y, t.a, t.X0, s, wt), st, data
+        return groups, P.normalised_point(st, p, t.Q, t.Y, t.a, t.X0, s, wt), st, data
 
     G, v = jax.jit(V(lambda *a: point(*a)[:2]))(*a2, T1)
     S, Z = T1.S, T1.Z
@@ -123,19 +124,19 @@ def main(argv=None):
     ai = structure(prob(*(a[0] for a in a2))).a_index
     u = tc.unroll
     out["us_per_instance_newton"] = timeit(jax.jit(V(
-        lambda g, v, S, Z: trk._newton(g, v, S, Z, nu, ai, tc))), G, v, S, Z)
+        lambda g, v, S, Z: P.track_newton(g, v, S, Z, nu, ai, tc))), G, v, S, Z)
     out["us_per_instance_inv_factors"] = timeit(jax.jit(V(
-        lambda S: ipm._inv_factors(S, u))), S)
+        lambda S: P.inverse_factors(S, u))), S)
     out["us_per_instance_schur"] = timeit(jax.jit(V(
-        lambda g, S, Z: ipm._schur(g, [f[1] for f in ipm._inv_factors(S, u)[0]], Z))), G, S, Z)
+        lambda g, S, Z: P.schur(g, [f[1] for f in P.inverse_factors(S, u)[0]], Z))), G, S, Z)
     out["us_per_instance_step_length"] = timeit(jax.jit(V(
-        lambda S, Z: ipm._max_step([f[0] for f in ipm._inv_factors(S, u)[0]], Z,
+        lambda S, Z: P.max_step([f[0] for f in P.inverse_factors(S, u)[0]], Z,
                                    tc.step_frac, tc.bisect, u))), S, Z)
     out["us_per_instance_pivot_cert"] = timeit(jax.jit(V(
-        lambda g, v: [la.is_pd(F + tc.margin * jnp.eye(F.shape[-1]), u)
+        lambda g, v: [P.is_pd(F + tc.margin * jnp.eye(F.shape[-1]), u)
                       for F in evaluate(g, v)])), G, v)
     out["us_per_instance_jacobi_cert"] = timeit(jax.jit(V(
-        lambda g, v: [la.min_eig(F, cfg.ipm.jacobi_sweeps) for F in evaluate(g, v)])), G, v)
+        lambda g, v: [P.min_eig(F, cfg.ipm.jacobi_sweeps) for F in evaluate(g, v)])), G, v)
     try:
         from identifier_cost import measure
         idc = measure(repeats=args.repeats)

@@ -33,7 +33,7 @@ from hmc_jax.lmi import (
     status_names,
     symmetrise,
 )
-from hmc_jax.lmi import _jax_batch
+from hmc_jax.lmi import _jax_batch, _validate
 from hmc_jax.lmi import _jax_linalg as la
 
 DEG = np.pi / 180.0
@@ -237,7 +237,7 @@ def test_vmap_equals_single(paper):
     jr = paper["jax"]
     solve1 = jax.jit(lambda p, w: jax_solve(p, w)[0])
     for i in (0, 7, N_PAPER - 1):
-        prob, _ = _jax_batch.build_problem(
+        prob, _ = _validate.validate(
             paper["A"][i], paper["B"][i], paper["x"][i], WX, WU, BD, GAMMA, DMAX,
             paper["umax"][i], C_ROWS, paper["ymax"][i])
         one = solve1(prob, jax_warm_init(prob))

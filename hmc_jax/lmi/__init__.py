@@ -5,13 +5,27 @@ and the status constants say whether its gain carries an eigenvalue certificate.
 :func:`lmi_blocks` is the single definition of the LMI matrices, usable with cvxpy,
 numpy or jax.numpy. ``robust_gain(..., backend="jax")`` and :func:`jax_solve` are the
 jittable, vmappable JAX backend (:class:`JaxLMIResult`, :class:`WarmStart`,
-:func:`jax_warm_init`). See docs/lmi.md.
+:func:`jax_warm_init`), the surface the batched engine uses:
+
+- a problem: :class:`JaxProblem` from :func:`problem_from_arrays` (validated shapes);
+- a solve: ``jax_solve(problem, warm, JaxConfig(ipm=IPMConfig(...)))`` → (result, warm);
+- the cache test: :func:`still_feasible` (does a kept point strictly satisfy this step's
+  LMIs?), decided by Cholesky pivots like every certificate of the JAX backend;
+- path following across steps: :class:`TrackConfig`, :class:`TrackState`,
+  :func:`track_init`, :func:`track_from_warm`, :func:`track_step`;
+- statuses: :data:`STATUSES` (names), :data:`STATUS_CODES` / :data:`CERTIFIED_CODE`
+  (their integer codes as data under ``jit``), :func:`status_names`.
+
+The pieces of one interior-point iteration, for benchmarks that time them, are
+:mod:`hmc_jax.lmi.pieces`. See docs/lmi.md.
 """
 from ._api import BACKENDS, normalised_problem, robust_gain
 from ._blocks import LMIData, lmi_blocks, symmetrise
 from ._result import (
     CERTIFIED,
     INFEASIBLE,
+    INPUT_INFEASIBLE,
+    LMI_STATUS,
     SOLVER_ERROR,
     STATUSES,
     UNCERTIFIED,
@@ -22,23 +36,40 @@ from ._result import (
 from ._cvxpy import ACCURATE_SOLVER_OPTS, DEFAULT_SOLVER_OPTS
 from ._scaling import X_FLOOR
 from ._jax_api import (
+    CERTIFIED_CODE,
     STATUS_CODES,
     JaxConfig,
     JaxLMIResult,
     WarmStart,
     status_names,
+    still_feasible,
 )
 from ._jax_api import solve as jax_solve
 from ._jax_api import warm_init as jax_warm_init
 from ._jax_ipm import IPMConfig
-from ._jax_problem import JaxProblem
+from ._jax_problem import JaxProblem, problem_from_arrays
+from ._jax_track import TrackConfig, TrackResult, TrackState
+from ._jax_track import from_warm as track_from_warm
+from ._jax_track import init as track_init
+from ._jax_track import step as track_step
 
 __all__ = [
+    "CERTIFIED_CODE",
+    "TrackConfig",
+    "TrackResult",
+    "TrackState",
+    "problem_from_arrays",
+    "still_feasible",
+    "track_from_warm",
+    "track_init",
+    "track_step",
     "ACCURATE_SOLVER_OPTS",
     "DEFAULT_SOLVER_OPTS",
     "BACKENDS",
     "CERTIFIED",
     "INFEASIBLE",
+    "INPUT_INFEASIBLE",
+    "LMI_STATUS",
     "IPMConfig",
     "JaxConfig",
     "JaxLMIResult",

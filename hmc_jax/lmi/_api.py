@@ -10,7 +10,7 @@ from . import _cvxpy
 from ._blocks import LMIData
 from ._result import LMIResult, certificate, decide_status
 from ._scaling import X_FLOOR, normalise, unscale
-from ._validate import validate
+from ._validate import as_numpy, check_margin, validate
 
 BACKENDS = ("cvxpy", "jax")
 
@@ -112,9 +112,10 @@ def robust_gain(
                                x_floor=x_floor, warm=warm, config=config)
     if warm is not None or config is not None:
         raise LMIInputError("warm, config: only for backend='jax'")
-    prob = validate(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax, margin)
+    prob = _one_problem(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax)
+    margin = check_margin(margin)
     data, s, w = normalise(prob, x_floor)
-    raw, point, seconds = _cvxpy.solve(data, prob.margin, solver_opts)
+    raw, point, seconds = _cvxpy.solve(data, margin, solver_opts)
 
     n, m = prob.B.shape[1], prob.B.shape[2]
     K = np.full((m, n), np.nan)
@@ -148,5 +149,14 @@ def normalised_problem(
     (``K = ỸQ̃⁻¹``, ``Q = s²Q̃``, ``Y = s²Ỹ``, ``a = w²s²ã``). For other backends and
     for checking a candidate point with :func:`certificate`.
     """
-    prob = validate(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax, 0.0)
-    return normalise(prob, x_floor)
+    return normalise(_one_problem(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax), x_floor)
+
+
+def _one_problem(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax):
+    """The validated problem of one instance, as numpy arrays (the cvxpy backend)."""
+    prob, batch = validate(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax)
+    if batch:
+        raise LMIInputError(f"x: got shape {tuple(prob.x.shape)}; the cvxpy backend solves "
+                            "one problem, allowed (n,); leading batch axes need "
+                            "backend='jax'")
+    return as_numpy(prob)

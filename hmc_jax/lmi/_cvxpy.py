@@ -7,7 +7,7 @@ The problem is built once per *structure* ``(n, m, L, nd, r, has_umax, p, q)`` w
 the margin). It is DPP (``problem.is_dpp()`` is checked at build time), so later
 calls only set ``.value``\\ s and cvxpy reuses the compiled canonicalisation: about
 6 ms a solve for the α channel with all constraints, versus about 36 ms when the
-problem is rebuilt (measured here; READING §4 says 10 and 50 ms).
+problem is rebuilt (measured here; docs/paper-reading.md, “Mixed H2/H∞ MPC” says 10 and 50 ms).
 
 Decision variables: ``Q = Qᵀ`` (n×n), ``Y`` (m×n), ``a`` (scalar) and, with an input
 bound, ``X = Xᵀ`` (m×m). Objective: minimise ``a``. Each LMI matrix ``M`` from

@@ -24,23 +24,13 @@ import numpy as np
 
 from ._blocks import LMIData, lmi_blocks
 from ._jax_linalg import eigvalsh
+from . import _scaling
 from ._scaling import X_FLOOR
+from ._validate import Problem
 
 
-class JaxProblem(NamedTuple):
-    """One problem in the caller's units (jnp arrays; optional parts ``None``)."""
-
-    A: Any  # (L, n, n)
-    B: Any  # (L, n, m)
-    x: Any  # (n,)
-    Wx: Any  # (p, n)
-    Wu: Any  # (q, m)
-    Bd: Any = None  # (n, nd)   with gamma, dmax
-    gamma: Any = None  # ()
-    dmax: Any = None  # ()
-    umax: Any = None  # (m,)
-    C: Any = None  # (r, n)     with ymax
-    ymax: Any = None  # (r,)
+#: The JAX backend's problem is the one validated problem type of both backends.
+JaxProblem = Problem
 
 
 class Structure(NamedTuple):
@@ -84,33 +74,13 @@ def _spectral_norm(W):
 
 
 def scales(prob: JaxProblem, x_floor: float = X_FLOOR):
-    """``(s, w)`` exactly as ``_scaling.scales`` (steps 2-3), jittable."""
-    w = jnp.maximum(_spectral_norm(prob.Wx), _spectral_norm(prob.Wu))
-    s = jnp.maximum(jnp.sqrt(jnp.sum(prob.x**2)), x_floor)
-    if prob.Bd is not None:
-        s = jnp.maximum(s, prob.gamma / w * jnp.sqrt(prob.dmax))
-    return s, w
+    """``(s, w)`` of ``_scaling.scales``, jittable (plain-jnp spectral norms)."""
+    return _scaling.scales(prob, x_floor, xp=jnp, spectral_norm=_spectral_norm)
 
 
 def normalise(prob: JaxProblem, x_floor: float = X_FLOOR):
     """The normalised :class:`LMIData` (jnp) and ``(s, w)``: ``_scaling.normalise``."""
-    s, w = scales(prob, x_floor)
-    Bd = c = Su = CA = CB = None
-    if prob.Bd is not None:
-        gamma_w = prob.gamma / w
-        Bd = prob.Bd / gamma_w
-        c = gamma_w * jnp.sqrt(prob.dmax) / s
-    if prob.umax is not None:
-        Su = jnp.diag(s / prob.umax)
-    if prob.C is not None:
-        Cbar = (s / prob.ymax)[:, None] * prob.C
-        CA = jnp.einsum("rn,lnk->lrk", Cbar, prob.A)
-        CB = jnp.einsum("rn,lnk->lrk", Cbar, prob.B)
-    data = LMIData(
-        A=prob.A, B=prob.B, x=(prob.x / s)[:, None], Wx=prob.Wx / w, Wu=prob.Wu / w,
-        Bd=Bd, c=c, Su=Su, CA=CA, CB=CB,
-    )
-    return data, s, w
+    return _scaling.normalise(prob, x_floor, xp=jnp, spectral_norm=_spectral_norm)
 
 
 def _vech(M):

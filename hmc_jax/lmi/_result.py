@@ -1,7 +1,7 @@
 """The result of one LMI MPC step, its status vocabulary and the certificate.
 
 Status rule (never trust a solver's own status: SCS was measured returning "optimal" at
-points that violate the LMIs by O(1), READING.md §4):
+points that violate the LMIs by O(1), docs/paper-reading.md, “Mixed H2/H∞ MPC”):
 
 * ``CERTIFIED``: the solver returned a point and the smallest eigenvalue of every LMI
   matrix (and of ``Q``) at that point is ``> 0``, whatever the solver printed (a
@@ -20,13 +20,22 @@ from typing import Mapping
 
 import numpy as np
 
+from ..enums import Enumeration
 from ._blocks import LMIData, lmi_blocks, symmetrise
 
-CERTIFIED = "certified"
-INFEASIBLE = "infeasible"
-UNCERTIFIED = "uncertified"
-SOLVER_ERROR = "solver_error"
-STATUSES = (CERTIFIED, INFEASIBLE, UNCERTIFIED, SOLVER_ERROR)
+#: Status of one LMI step: the name (tables, ``LMIResult.status``), its integer code (the
+#: JAX backend's data under ``jit``: ``LMI_STATUS.CERTIFIED`` …) and its meaning.
+LMI_STATUS = Enumeration(
+    "LMI",
+    certified="a point came back and every LMI (and Q) is positive definite there",
+    infeasible="the solver reported infeasibility and no certified point came back",
+    uncertified="a point came back but fails the eigenvalue certificate",
+    solver_error="an exception, or no point at all",
+    input_infeasible="the tightened input bound umax = δmax − |uc| is ≤ 0: nothing to "
+                     "solve (the controller's check before the LMI)",
+)
+CERTIFIED, INFEASIBLE, UNCERTIFIED, SOLVER_ERROR, INPUT_INFEASIBLE = tuple(LMI_STATUS)
+STATUSES = tuple(LMI_STATUS)
 
 #: Raw cvxpy statuses that mean "the solver says the problem is infeasible".
 _INFEASIBLE_RAW = ("infeasible", "infeasible_inaccurate")

@@ -3,7 +3,7 @@
 Each scaling below is a congruence ``M ↦ TᵀMT`` with ``T`` nonsingular (which keeps
 ``M ⪰ 0`` and, by Sylvester's law of inertia, the sign of every eigenvalue) or a change
 of variables, so the normalised problem has the same feasible gains ``K`` and the same
-optimum. READING.md §4 measured that without steps 1-3 Clarabel reports feasible
+optimum. docs/paper-reading.md, “Mixed H2/H∞ MPC” measured that without steps 1-3 Clarabel reports feasible
 instances infeasible or fails numerically; the choices in steps 3-4 were measured here
 (docs/lmi.md).
 
@@ -31,7 +31,7 @@ instances infeasible or fails numerically; the choices in steps 3-4 were measure
    ``x/s``, ``c̃/s``, ``umax/s``, ``ymax/s``. ``K = YQ⁻¹ = ỸQ̃⁻¹`` is unchanged;
    ``Q = s²Q̃``, ``Y = s²Ỹ``, ``a = s²ã``. Any ``s > 0`` is exact; this choice makes
    the larger of ``‖x/s‖`` and ``c̃/s`` equal to one, so the H2 block's constants are
-   O(1) and ``ã = O(1)`` (``a ≥ γ̃²dmax + xᵀPx``). The brief (and READING §4)
+   O(1) and ``ã = O(1)`` (``a ≥ γ̃²dmax + xᵀPx``). The brief (and docs/paper-reading.md, “Mixed H2/H∞ MPC”)
    proposed ``s = ‖x‖₂``; with ``‖x‖ ≪ c̃`` that makes ``c̃/s`` and ``ã`` large and,
    in α-channel closed loops, 18 % of steps came back violating an LMI, against none
    with this choice (docs/lmi.md).
@@ -56,46 +56,49 @@ from __future__ import annotations
 import numpy as np
 
 from ._blocks import LMIData
-from ._validate import Problem
 
 #: Floor on the state scale ``s`` (used when ``x == 0`` and there is no disturbance).
 X_FLOOR = 1e-12
 
 
-def scales(prob: Problem, x_floor: float = X_FLOOR) -> tuple[float, float]:
-    """``(s, w)``: the state and weight normalisations for ``prob`` (steps 2-3)."""
-    w = float(max(np.linalg.norm(prob.Wx, 2), np.linalg.norm(prob.Wu, 2)))
-    c_w = 0.0 if prob.Bd is None else prob.gamma / w * np.sqrt(prob.dmax)
-    s = float(max(np.linalg.norm(prob.x), c_w, x_floor))
+def _spectral_norm_np(W):
+    return np.linalg.norm(W, 2)
+
+
+def scales(prob, x_floor: float = X_FLOOR, *, xp=np, spectral_norm=_spectral_norm_np):
+    """``(s, w)``: the state and weight normalisations for ``prob`` (steps 2-3).
+
+    ``xp``: the array module (numpy for the cvxpy backend, jax.numpy under ``jit``);
+    ``spectral_norm(W) = ‖W‖₂`` (the JAX backend passes a plain-jnp Jacobi version).
+    """
+    w = xp.maximum(spectral_norm(prob.Wx), spectral_norm(prob.Wu))
+    s = xp.maximum(xp.sqrt(xp.sum(prob.x ** 2)), x_floor)
+    if prob.Bd is not None:
+        s = xp.maximum(s, prob.gamma / w * xp.sqrt(prob.dmax))
     return s, w
 
 
-def normalise(prob: Problem, x_floor: float = X_FLOOR) -> tuple[LMIData, float, float]:
-    """The normalised problem data (numpy arrays) and the scales ``(s, w)`` used."""
-    s, w = scales(prob, x_floor)
+def normalise(prob, x_floor: float = X_FLOOR, *, xp=np, spectral_norm=_spectral_norm_np):
+    """The normalised problem data and the scales ``(s, w)`` used (steps 1-4), for a
+    :class:`~hmc_jax.lmi._validate.Problem` of one instance; the one normalisation of
+    both backends (``xp``, ``spectral_norm`` as in :func:`scales`)."""
+    s, w = scales(prob, x_floor, xp=xp, spectral_norm=spectral_norm)
     Bd = c = Su = CA = CB = None
     if prob.Bd is not None:
         gamma_w = prob.gamma / w
         Bd = prob.Bd / gamma_w  # steps 1-2
-        c = np.asarray(gamma_w * np.sqrt(prob.dmax) / s)  # steps 1-3, c ≤ 1
+        c = xp.asarray(gamma_w * xp.sqrt(prob.dmax) / s)  # steps 1-3, c ≤ 1
     if prob.umax is not None:
-        Su = np.diag(s / prob.umax)  # steps 3-4
+        Su = xp.diag(s / prob.umax)  # steps 3-4
     if prob.C is not None:
         Cbar = (s / prob.ymax)[:, None] * prob.C  # steps 3-4
-        CA = np.einsum("rn,lnk->lrk", Cbar, prob.A)
-        CB = np.einsum("rn,lnk->lrk", Cbar, prob.B)
-    data = LMIData(
-        A=np.ascontiguousarray(prob.A),
-        B=np.ascontiguousarray(prob.B),
-        x=(prob.x / s)[:, None],
-        Wx=prob.Wx / w,
-        Wu=prob.Wu / w,
-        Bd=Bd,
-        c=c,
-        Su=Su,
-        CA=CA,
-        CB=CB,
-    )
+        CA = xp.einsum("rn,lnk->lrk", Cbar, prob.A)
+        CB = xp.einsum("rn,lnk->lrk", Cbar, prob.B)
+    contiguous = np.ascontiguousarray if xp is np else (lambda a: a)
+    data = LMIData(A=contiguous(prob.A), B=contiguous(prob.B), x=(prob.x / s)[:, None],
+                   Wx=prob.Wx / w, Wu=prob.Wu / w, Bd=Bd, c=c, Su=Su, CA=CA, CB=CB)
+    if xp is np:
+        s, w = float(s), float(w)
     return data, s, w
 
 

@@ -1,145 +1,212 @@
-"""Argument checking for :func:`hmc_jax.lmi.robust_gain`.
+"""One problem type and one validator for both backends of the LMI step.
 
-Every failure raises :class:`hmc_jax.errors.LMIInputError` with a message naming the
-argument, what was received and what is allowed. The output is a :class:`Problem` of
-float64 numpy arrays with the vertices stacked.
+:func:`validate` checks the arguments of :func:`hmc_jax.lmi.robust_gain` (shapes,
+finiteness, positivity, the arguments that come together) once, for the cvxpy
+reference backend (one problem) and the JAX backend (leading batch axes of ``x``), and
+returns a :class:`Problem` of float64 ``jnp`` arrays broadcast to ``(*batch, ...)``.
+Every failure raises :class:`hmc_jax.errors.LMIInputError` naming the argument, what
+was received and what is allowed.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import Any, NamedTuple, Optional
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..errors import LMIInputError
 
 
 class Problem(NamedTuple):
-    """A validated problem in the caller's units (float64 numpy arrays)."""
+    """One LMI step's data in the caller's units (optional parts ``None``); with leading
+    batch axes on every field when validated for a batch."""
 
-    A: np.ndarray  # (L, n, n)
-    B: np.ndarray  # (L, n, m)
-    x: np.ndarray  # (n,)
-    Wx: np.ndarray  # (p, n)
-    Wu: np.ndarray  # (q, m)
-    Bd: Optional[np.ndarray]  # (n, nd)
-    gamma: Optional[float]
-    dmax: Optional[float]
-    umax: Optional[np.ndarray]  # (m,)
-    C: Optional[np.ndarray]  # (r, n)
-    ymax: Optional[np.ndarray]  # (r,)
-    margin: float
+    A: Any  # (L, n, n) polytope vertices
+    B: Any  # (L, n, m)
+    x: Any  # (n,) current state
+    Wx: Any  # (p, n) state weight
+    Wu: Any  # (q, m) input weight
+    Bd: Any = None  # (n, nd)   with gamma, dmax
+    gamma: Any = None  # ()
+    dmax: Any = None  # ()
+    umax: Any = None  # (m,)
+    C: Any = None  # (r, n)     with ymax
+    ymax: Any = None  # (r,)
 
 
-def _array(name: str, value) -> np.ndarray:
+def check_margin(margin) -> float:
+    """The LMI margin as a float >= 0 (LMIInputError otherwise)."""
     try:
-        arr = np.asarray(value, dtype=np.float64)
+        m = np.asarray(margin, dtype=float)
+    except (TypeError, ValueError):
+        raise LMIInputError(f"margin: must be a scalar >= 0, got {margin!r}") from None
+    if m.ndim != 0 or not m >= 0:
+        raise LMIInputError(f"margin: must be a scalar >= 0, got {margin!r}")
+    return float(m)
+
+
+def as_numpy(prob: Problem) -> Problem:
+    """The same problem as float64 numpy arrays (the cvxpy backend's input)."""
+    return Problem(*(None if v is None else np.asarray(v, dtype=np.float64) for v in prob))
+
+
+def _is_concrete(a) -> bool:
+    return not isinstance(a, jax.core.Tracer)
+
+
+def _arr(name: str, value):
+    try:
+        a = jnp.asarray(value, dtype=jnp.float64)
     except (TypeError, ValueError) as exc:
         raise LMIInputError(f"{name}: expected a real array, got {value!r} ({exc})") from exc
-    if not np.all(np.isfinite(arr)):
-        raise LMIInputError(f"{name}: all entries must be finite, got {arr!r}")
-    return arr
+    if _is_concrete(a) and not bool(jnp.all(jnp.isfinite(a))):
+        raise LMIInputError(f"{name}: all entries must be finite, got {np.asarray(a)!r}")
+    return a
 
 
-def _shape_error(name: str, arr: np.ndarray, allowed: str) -> LMIInputError:
-    return LMIInputError(f"{name}: got shape {arr.shape}, allowed {allowed}")
+def _positive(name: str, a) -> None:
+    if _is_concrete(a) and not bool(jnp.all(a > 0)):
+        raise LMIInputError(f"{name}: every entry must be > 0, got {np.asarray(a)!r}")
 
 
-def _positive_scalar(name: str, value) -> float:
-    arr = _array(name, value)
-    if arr.ndim != 0:
-        raise _shape_error(name, arr, "a scalar")
-    if not arr > 0:
-        raise LMIInputError(f"{name}: must be > 0, got {float(arr)!r}")
-    return float(arr)
+def _shape_error(name, a, allowed) -> LMIInputError:
+    return LMIInputError(f"{name}: got shape {tuple(a.shape)}, allowed {allowed}")
 
 
-def _positive_vector(name: str, value, size: int, what: str) -> np.ndarray:
-    arr = _array(name, value)
-    if arr.ndim == 0:
-        arr = np.full(size, float(arr))
-    if arr.shape != (size,):
-        raise _shape_error(name, arr, f"a scalar or ({size},) ({what})")
-    if not np.all(arr > 0):
-        raise LMIInputError(f"{name}: every entry must be > 0, got {arr!r}")
-    return arr
+def _vertices(name, a, nb: int, core: tuple, allowed: str):
+    """``a`` as ``(*b, L, *core)``: shared ``core``-shaped, ``(*b, *core)`` or ``(*b, L, *core)``."""
+    if a.ndim == len(core) and nb > 0:
+        a = a[(None,) * nb]
+    if a.ndim == nb + len(core):
+        a = a[..., None, :, :]
+    if a.ndim != nb + 1 + len(core) or a.shape[nb + 1 :] != core or a.shape[nb] < 1:
+        raise _shape_error(name, a, allowed)
+    return a
 
 
-def validate(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax, margin) -> Problem:
-    """Check shapes and values; promote single matrices to one vertex; broadcast."""
-    A = _array("A", A)
-    B = _array("B", B)
-    A_in, B_in = A, B
-    if A.ndim == 2:
-        A = A[None]
-    if A.ndim != 3 or A.shape[1] != A.shape[2] or A.shape[0] < 1 or A.shape[1] < 1:
-        raise _shape_error("A", A_in, "(n, n) or (L, n, n) with L, n >= 1")
-    n = A.shape[1]
-    if B.ndim == 1 and B.shape[0] == n:
+def _matrix(name, a, nb: int, rows: Optional[int], cols: int, allowed: str):
+    """A per-instance or shared 2-D matrix as ``(*b, rows, cols)``."""
+    if a.ndim == 2 and nb > 0:
+        a = a[(None,) * nb]
+    if a.ndim != nb + 2 or a.shape[-1] != cols or (rows is not None and a.shape[-2] != rows) \
+            or a.shape[-2] < 1:
+        raise _shape_error(name, a, allowed)
+    return a
+
+
+def _bound(name, a, nb: int, batch: tuple, size: int, what: str):
+    """``umax``/``ymax`` as ``(*b, size)``: a scalar or ``(size,)`` (shared; this
+    reading wins when ``batch == (size,)``), ``(*batch, size)`` or ``(*batch, 1)``, or
+    ``batch``-shaped (one bound for every entry of an instance)."""
+    if a.ndim == 0:
+        a = a * jnp.ones(size)
+    if a.shape == (size,):
+        return a[(None,) * nb] if nb else a
+    if nb and a.ndim == nb + 1 and a.shape[-1] in (size, 1):
+        return a * jnp.ones(size)
+    if nb and a.ndim == nb:
+        return a[..., None] * jnp.ones(size)
+    raise _shape_error(name, a, f"a scalar, ({size},) ({what}), (*batch,), (*batch, {size}) "
+                       f"or (*batch, 1) with batch = {batch}")
+
+
+def _scalar(name, a, nb: int, batch: tuple):
+    if a.ndim == 0:
+        return a[(None,) * nb] if nb else a
+    if a.ndim != nb or nb == 0:
+        raise _shape_error(name, a, f"a scalar or {batch}")
+    return a
+
+
+def validate(A, B, x, Wx, Wu, Bd=None, gamma=None, dmax=None, umax=None, C=None, ymax=None):
+    """The checked :class:`Problem`, every field broadcast to ``(*batch, ...)``:
+    ``(problem, batch)``, ``batch`` the leading axes of ``x`` (``()`` for one problem).
+
+    Single matrices are promoted to one vertex; a single ``A`` or ``B`` is shared by
+    every vertex of the other; scalar weights mean ``W·I``; scalar bounds are shared by
+    every input (output row). Values are checked where they are concrete (not under
+    ``jit``): finite, ``gamma, dmax, umax, ymax > 0``, not both weights zero.
+    """
+    x = _arr("x", x)
+    if x.ndim < 1 or x.shape[-1] < 1:
+        raise _shape_error("x", x, "(n,) or (*batch, n)")
+    batch, nb, n = tuple(x.shape[:-1]), x.ndim - 1, x.shape[-1]
+    A = _arr("A", A)
+    if nb == 0 and A.ndim in (2, 3) and A.shape[-1] == A.shape[-2] and A.shape[-1] != n:
+        # one problem: a well-formed A fixes the state dimension, the mismatch is x's
+        # (with batch axes x fixes both the batch and n, and A is checked against it)
+        raise _shape_error("x", x, f"({A.shape[-1]},) or (*batch, {A.shape[-1]}), the "
+                           f"state dimension of A")
+    A = _vertices("A", A, nb, (n, n), f"({n}, {n}), (*batch, {n}, {n}) or "
+                  f"(*batch, L, {n}, {n}) with batch = {batch}")
+    B = _arr("B", B)
+    if nb == 0 and B.ndim == 1 and B.shape[0] == n:
         B = B[:, None]
-    if B.ndim == 2:
-        B = B[None]
-    if B.ndim != 3 or B.shape[1] != n or B.shape[2] < 1:
-        raise _shape_error("B", B_in, f"(n, m), (L, n, m) or (n,) with n = {n}, m >= 1")
-    LA, LB = A.shape[0], B.shape[0]
-    if LA != LB:
-        if LA == 1:
-            A = np.broadcast_to(A, (LB, n, n))
-        elif LB == 1:
-            B = np.broadcast_to(B, (LA,) + B.shape[1:])
-        else:
-            raise LMIInputError(
-                f"B: got {LB} vertices but A has {LA}; allowed the same number, "
-                "or one of them single (it is then shared by every vertex)"
-            )
-    m = B.shape[2]
-
-    x = _array("x", x)
-    if x.shape != (n,):
-        raise _shape_error("x", x, f"({n},)")
-    Wx = _array("Wx", Wx)
+    if B.ndim < 2 or B.shape[-2] != n or B.shape[-1] < 1:
+        raise _shape_error("B", B, f"({n}, m), (*batch, {n}, m) or (*batch, L, {n}, m)")
+    m = B.shape[-1]
+    B = _vertices("B", B, nb, (n, m), f"({n}, m), (*batch, {n}, m) or (*batch, L, {n}, m)"
+                  f" with batch = {batch}")
+    LA, LB = A.shape[nb], B.shape[nb]
+    if LA != LB and 1 not in (LA, LB):
+        raise LMIInputError(f"B: got {LB} vertices but A has {LA}; allowed the same "
+                            "number, or one of them single (it is then shared)")
+    L = max(LA, LB)
+    Wx, Wu = _arr("Wx", Wx), _arr("Wu", Wu)
     if Wx.ndim == 0:
-        Wx = Wx * np.eye(n)
-    if Wx.ndim != 2 or Wx.shape[1] != n or Wx.shape[0] < 1:
-        raise _shape_error("Wx", Wx, f"a scalar (times I) or (p, {n}) with p >= 1")
-    Wu = _array("Wu", Wu)
+        Wx = Wx * jnp.eye(n)
     if Wu.ndim == 0:
-        Wu = Wu * np.eye(m)
-    if Wu.ndim != 2 or Wu.shape[1] != m or Wu.shape[0] < 1:
-        raise _shape_error("Wu", Wu, f"a scalar (times I) or (q, {m}) with q >= 1")
-    if np.linalg.norm(Wx, 2) == 0.0 and np.linalg.norm(Wu, 2) == 0.0:
+        Wu = Wu * jnp.eye(m)
+    Wx = _matrix("Wx", Wx, nb, None, n, f"a scalar, (p, {n}) or (*batch, p, {n})")
+    Wu = _matrix("Wu", Wu, nb, None, m, f"a scalar, (q, {m}) or (*batch, q, {m})")
+    if _is_concrete(Wx) and _is_concrete(Wu) and not bool(
+            jnp.all(jnp.any(Wx != 0, axis=(-2, -1)) | jnp.any(Wu != 0, axis=(-2, -1)))):
         raise LMIInputError("Wx, Wu: both are zero; at least one weight must be nonzero")
 
     given = {"Bd": Bd is not None, "gamma": gamma is not None, "dmax": dmax is not None}
     if any(given.values()) and not all(given.values()):
         missing = [k for k, v in given.items() if not v]
-        raise LMIInputError(
-            f"{', '.join(missing)}: missing; Bd, gamma and dmax must be given together "
-            f"(got {', '.join(k for k, v in given.items() if v)})"
-        )
+        raise LMIInputError(f"{', '.join(missing)}: missing; Bd, gamma and dmax must be "
+                            "given together")
     if Bd is not None:
-        Bd = _array("Bd", Bd)
-        if Bd.ndim == 1:
+        Bd = _arr("Bd", Bd)
+        if Bd.ndim == 1 and Bd.shape[0] == n:
             Bd = Bd[:, None]
-        if Bd.ndim != 2 or Bd.shape[0] != n or Bd.shape[1] < 1:
-            raise _shape_error("Bd", Bd, f"({n}, nd) or ({n},)")
-        gamma = _positive_scalar("gamma", gamma)
-        dmax = _positive_scalar("dmax", dmax)
-
+        Bd = _matrix("Bd", Bd, nb, n, Bd.shape[-1] if Bd.ndim else 0,
+                     f"({n},), ({n}, nd) or (*batch, {n}, nd)")
+        gamma = _scalar("gamma", _arr("gamma", gamma), nb, batch)
+        dmax = _scalar("dmax", _arr("dmax", dmax), nb, batch)
+        _positive("gamma", gamma)
+        _positive("dmax", dmax)
     if umax is not None:
-        umax = _positive_vector("umax", umax, m, "one bound per input")
-
+        umax = _bound("umax", _arr("umax", umax), nb, batch, m, "one bound per input")
+        _positive("umax", umax)
     if (C is None) != (ymax is None):
-        name = "ymax" if ymax is None else "C"
-        raise LMIInputError(f"{name}: missing; C and ymax must be given together")
+        raise LMIInputError(f"{'ymax' if ymax is None else 'C'}: missing; C and ymax must "
+                            "be given together")
     if C is not None:
-        C = _array("C", C)
+        C = _arr("C", C)
         if C.ndim == 1:
             C = C[None]
-        if C.ndim != 2 or C.shape[1] != n or C.shape[0] < 1:
-            raise _shape_error("C", C, f"(r, {n}) or ({n},)")
-        ymax = _positive_vector("ymax", ymax, C.shape[0], "one bound per row of C")
+        C = _matrix("C", C, nb, None, n, f"({n},), (r, {n}) or (*batch, r, {n})")
+        ymax = _bound("ymax", _arr("ymax", ymax), nb, batch, C.shape[-2],
+                      "one bound per row of C")
+        _positive("ymax", ymax)
 
-    margin_arr = _array("margin", margin)
-    if margin_arr.ndim != 0 or not margin_arr >= 0:
-        raise LMIInputError(f"margin: must be a scalar >= 0, got {margin!r}")
-    return Problem(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax, float(margin_arr))
+    def full(a, core_nd):
+        return None if a is None else jnp.broadcast_to(a, batch + a.shape[a.ndim - core_nd:])
+
+    A = jnp.broadcast_to(A, A.shape[:nb] + (L, n, n))
+    B = jnp.broadcast_to(B, B.shape[:nb] + (L, n, m))
+    try:
+        prob = Problem(
+            A=full(A, 3), B=full(B, 3), x=x, Wx=full(Wx, 2), Wu=full(Wu, 2),
+            Bd=full(Bd, 2), gamma=full(gamma, 0), dmax=full(dmax, 0), umax=full(umax, 1),
+            C=full(C, 2), ymax=full(ymax, 1))
+    except ValueError as exc:  # leading axes that do not broadcast against x's
+        raise LMIInputError(f"batch axes: {exc}; the leading axes of every argument must "
+                            f"broadcast against x's batch shape {batch}") from exc
+    return prob, batch
+
+
