@@ -1,4 +1,4 @@
-"""Per-channel second-order characteristic model (paper eqs 3-5, READING.md §2).
+"""Per-channel second-order characteristic model (paper eqs 3-5, docs/paper-reading.md, “Characteristic model”).
 
 Each attitude channel c ∈ (α, β, φ) is described by::
 
@@ -36,23 +36,12 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from .params import PlantParams
-from .plant import ALPHA, BETA, DELTA_A, DELTA_E, DELTA_R, PHI
+from .channels import (CHANNELS, CROSS_CHANNELS, CROSS_INDICES, INPUT_INDEX,  # noqa: F401
+                       INPUT_INDICES, INPUT_SIGN, INPUT_SIGNS, OUTPUT_INDEX, OUTPUT_INDICES)
+from .plant import DELTA_A, DELTA_E, DELTA_R
 
-CHANNELS = ("alpha", "beta", "phi")
-#: State index of each channel's output angle.
-OUTPUT_INDEX = {"alpha": ALPHA, "beta": BETA, "phi": PHI}
-#: Surface (input index) driving each channel.
-INPUT_INDEX = {"alpha": DELTA_E, "beta": DELTA_R, "phi": DELTA_A}
-#: δ_surface = INPUT_SIGN[c] · u_c (equivalent input u_c); makes every g positive.
-INPUT_SIGN = {"alpha": 1.0, "beta": -1.0, "phi": 1.0}
-#: The other two channels, whose angles enter each channel's lumped disturbance
-#: (Δα = m11 β + m12 φ + Δα1, Δβ = m21 α + m22 φ + Δβ1, Δφ = m31 α + m32 β + Δφ1).
-CROSS_CHANNELS = {"alpha": ("beta", "phi"), "beta": ("alpha", "phi"), "phi": ("alpha", "beta")}
-#: The same maps as tuples in CHANNELS order, for array code.
-OUTPUT_INDICES = tuple(OUTPUT_INDEX[c] for c in CHANNELS)
-INPUT_INDICES = tuple(INPUT_INDEX[c] for c in CHANNELS)
-INPUT_SIGNS = tuple(INPUT_SIGN[c] for c in CHANNELS)
-CROSS_INDICES = tuple(tuple(OUTPUT_INDEX[o] for o in CROSS_CHANNELS[c]) for c in CHANNELS)
+# The channel layout (which angle, surface and sign each channel has) is defined once in
+# hmc_jax.models.channels; the names above are re-exported for the formulas below.
 
 
 class ChannelModel(NamedTuple):

@@ -1,6 +1,6 @@
 """Gray (1-AGO) and plain least-squares identification of one characteristic-model channel.
 
-Model (paper eqs 3-5 with the lumped disturbance written out, READING.md §2-3)::
+Model (paper eqs 3-5 with the lumped disturbance written out, docs/paper-reading.md, “Characteristic model” and “Gray identification”)::
 
     y(k+1) = f1 y(k) + f2 y(k−1) + g u(k) + m1 c1(k) + m2 c2(k) + Δ,
     θ = [f1, f2, g, m1, m2, Δ]
@@ -68,21 +68,25 @@ from jax import lax
 
 from ._lstsq import (back_substitute, cholesky_inverse_trace_entries, cholesky_solve_entries,
                      equilibrate, householder_triangularize, triangular_cond)
-from ..errors import HmcError
+from ..enums import Flags
+from ..errors import GrayIdInputError  # noqa: F401  (raised below, importable here)
+from .channels import PARAM_NAMES  # noqa: F401  (θ's entries, defined with the channels)
 
-PARAM_NAMES = ("f1", "f2", "g", "m1", "m2", "delta")
 METHODS = ("ago", "plain")
 SOLVERS = ("sliding", "qr")
 
-#: Status bit flags (combine with |): 0 means a clean, data-dominated estimate.
+#: Status of an estimate, bit flags combined with | (0: a clean, data-dominated estimate).
+ID_STATUS = Flags(
+    "identifier",
+    ill_conditioned="the equilibrated data's condition number exceeds cond_max: the "
+                    "estimate is prior-dominated",
+    projected="at least one free entry was clipped to its a-priori box [lo, hi]",
+    nonfinite="non-finite data or result: the prior mean is returned",
+)
 STATUS_OK = 0
-STATUS_ILL_CONDITIONED = 1  # cond of the equilibrated data > cond_max: prior-dominated
-STATUS_PROJECTED = 2  # at least one free entry was clipped to [lo, hi]
-STATUS_NONFINITE = 4  # non-finite data or result: the prior mean is returned
-
-
-class GrayIdInputError(HmcError):
-    """Bad shapes or configuration passed to ``gray_id`` (raised at trace time)."""
+STATUS_ILL_CONDITIONED = ID_STATUS.ILL_CONDITIONED
+STATUS_PROJECTED = ID_STATUS.PROJECTED
+STATUS_NONFINITE = ID_STATUS.NONFINITE
 
 
 class Prior(NamedTuple):

@@ -17,6 +17,12 @@ def run_key(seed: int, draw: int | None = None):
     return key if draw is None else jax.random.fold_in(key, draw)
 
 
+def run_keys(seed: int, draws):
+    """(B, 2) noise keys of campaign draws ``draws``: row i is ``run_key(seed, draws[i])``."""
+    key = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(draws, dtype=jnp.uint32))
+
+
 def sample(key, k, sigma):
     """(3,) noise on (α, β, φ) at step k, standard deviation ``sigma`` (rad)."""
     return sigma * jax.random.normal(jax.random.fold_in(key, k), (3,))

@@ -1,6 +1,6 @@
 """Plant parameters as immutable PyTrees, with the paper's ranges and defaults.
 
-Sign convention (READING.md §1): damping and cross-coupling coefficients are negative
+Sign convention (docs/paper-reading.md, “Plant”): damping and cross-coupling coefficients are negative
 as printed; control powers (kxa, kxr, kye, kza, kzr) are positive. With this
 convention the pitch and roll channels have positive characteristic-model gain g;
 the sideslip channel's physical gain is negative (β̇ = ωx sin α − ωz cos α), so its
@@ -75,7 +75,7 @@ class PlantParams(NamedTuple):
     moment_amp: (3,) amplitudes of the disturbance angular accelerations
         M1, M2, M3 (roll, pitch, yaw), rad/s²; M_i(t) = moment_amp_i · sin(moment_freq · t).
     moment_freq: rad/s.
-    flight_path_angle: γ_fp in rad; the pitch Euler angle is θ = α + γ_fp (READING §1).
+    flight_path_angle: γ_fp in rad; the pitch Euler angle is θ = α + γ_fp (docs/paper-reading.md, “Plant”).
     """
 
     aero: AeroCoeffs

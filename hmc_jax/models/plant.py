@@ -1,7 +1,7 @@
 """Six-state nonlinear attitude dynamics of the reentry vehicle (paper eqs 1-2).
 
 State ``x = [α, β, φ, ωx, ωy, ωz]`` (rad, rad/s), input ``δ = [δa, δe, δr]`` (rad:
-aileron, elevator, rudder). US body axes (READING.md §1): x forward (roll), y right
+aileron, elevator, rudder). US body axes (docs/paper-reading.md, “Plant”): x forward (roll), y right
 wing (pitch), z down (yaw), so ``ωx, ωy, ωz`` are p, q, r. Signed form::
 
     α̇  = ωy − tan β (ωx cos α + ωz sin α)
@@ -55,7 +55,7 @@ def inertia_coefficients(inertia: Inertia):
         I5 = (Ix (Ix − Iy) + Ixz²) / Γ     (ωx ωy in ω̇z)
         I6 = −I2                           (ωy ωz in ω̇z)
 
-    These are READING.md §1's signs, verified against a direct solve of Euler's
+    These are docs/paper-reading.md, “Plant”'s signs, verified against a direct solve of Euler's
     equations in ``tests/test_plant.py``. Only inertia ratios matter.
     """
     ix, iy, iz, ixz = inertia.ixx, inertia.iyy, inertia.izz, inertia.ixz

@@ -1,4 +1,4 @@
-"""Integral-augmented tracking model of one channel (READING §4).
+"""Integral-augmented tracking model of one channel (docs/paper-reading.md, “Mixed H2/H∞ MPC”).
 
 Deviation coordinates ỹ = y − y_c and the integral of the error e:
 

@@ -3,7 +3,7 @@
 A study describes one closed-loop scenario: which plant, the initial state and
 commands, the plant's coefficients and disturbances, the identifier and the LMI MPC
 settings. Units at this edge are the paper's: degrees, degrees per second, seconds.
-Conversion to radians happens in :mod:`hmc_jax.loops.reference`.
+Conversion to radians happens in :mod:`hmc_jax.loops.settings`, for both closed loops.
 
 Monte Carlo campaigns add ``[campaign]`` (sampler, seed, draws, chunk), ``[lmi]`` (when the
 batched engine re-solves) and ``[dispersions.NAME]`` tables (docs/dispersions.md).
@@ -12,15 +12,16 @@ Every key, its default and meaning: ``hmc-jax keys`` (or :func:`describe`).
 """
 from __future__ import annotations
 
-import dataclasses
-import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from ._schema import build, spec
+from .dispersion import (DISPERSABLE, DISTRIBUTIONS, Dispersion,  # noqa: F401
+                         DispersionsSection, check_dispersions)
 from ..errors import StudyError
-from ..models.params import AERO_NAMES, PAPER_AERO_RANGES, WINGED_CONE_INERTIA
+from ..models.channels import MODEL_PARAMS, channels_of
+from ..models.params import PAPER_AERO_RANGES, WINGED_CONE_INERTIA
 
 _MID = {k: 0.5 * (lo + hi) for k, (lo, hi) in PAPER_AERO_RANGES.items()}
 
@@ -85,7 +86,7 @@ class AeroSection:
     kzr: float = _aero_field("kzr")
 
     def check(self, where):
-        # Physical meaning (READING §1): damping negative, control powers positive.
+        # Physical meaning (docs/paper-reading.md, “Plant”): damping negative, control powers positive.
         for k in ("kxx", "kyy", "kzz"):
             if getattr(self, k) >= 0:
                 raise StudyError(f"{where}.{k} = {getattr(self, k)!r}: a damping coefficient "
@@ -156,7 +157,7 @@ class ChannelPrior:
     rate_max_deg_s: float = spec(60.0, lo=0.0, lo_open=True, doc="|dy/dt| bound (rate row)")
 
     def check(self, where):
-        for name in ("f1", "f2", "g"):
+        for name in MODEL_PARAMS:
             lo, hi = getattr(self, f"{name}_range")
             v = getattr(self, name)
             if not lo <= v <= hi:
@@ -165,7 +166,7 @@ class ChannelPrior:
 
 
 # Default priors: the middle of the paper's printed characteristic-model ranges
-# (READING §2); angle bounds are not in the paper (chosen, docs/paper-reading.md).
+# (docs/paper-reading.md, “Characteristic model”); angle bounds are not in the paper (chosen, docs/paper-reading.md).
 _DEFAULT_PRIORS = {
     "alpha": dict(g=2.4059e-3, angle_max_deg=10.0),
     "beta": dict(g=3.7169e-4, angle_max_deg=5.0),
@@ -254,194 +255,6 @@ class LMISection:
                                  "when the data move")
 
 
-#: Distributions of a dispersed parameter and the keys each one takes.
-DISTRIBUTIONS: dict[str, tuple[str, ...]] = {
-    "uniform": ("lo", "hi"),
-    "normal": ("mean", "std"),
-    "truncnormal": ("mean", "std", "lo", "hi"),
-    "fixed": ("value",),
-}
-
-
-@dataclass(frozen=True)
-class Dispersion:
-    """One ``[dispersions.NAME]`` table: the distribution of one study value."""
-
-    dist: str = spec(choices=tuple(DISTRIBUTIONS),
-                     doc="'uniform' (lo, hi), 'normal' (mean, std), 'truncnormal' "
-                         "(mean, std, lo, hi), 'fixed' (value)")
-    lo: float | None = spec(None, doc="lower end (uniform, truncnormal); uniform on an aero "
-                                      "coefficient without lo, hi: the paper's range")
-    hi: float | None = spec(None, doc="upper end (uniform, truncnormal)")
-    mean: float | None = spec(None, doc="mean of the (untruncated) normal")
-    std: float | None = spec(None, lo=0.0, lo_open=True,
-                             doc="standard deviation of the (untruncated) normal")
-    value: float | None = spec(None, doc="the value (fixed)")
-
-    def check(self, where):
-        takes = DISTRIBUTIONS[self.dist]
-        for k in ("lo", "hi", "mean", "std", "value"):
-            if getattr(self, k) is not None and k not in takes:
-                raise StudyError(f"{where}.{k} = {getattr(self, k)!r}: not used by dist = "
-                                 f"{self.dist!r}, which takes {', '.join(takes)}")
-        missing = [k for k in takes if getattr(self, k) is None]
-        if self.dist == "uniform" and missing == ["lo", "hi"]:
-            return  # the default range; only aero coefficients have one (DispersionsSection)
-        if missing:
-            raise StudyError(f"{where}.{missing[0]}: missing; dist = {self.dist!r} takes "
-                             f"{', '.join(takes)}")
-        if self.lo is not None and not self.lo < self.hi:
-            what = ("the truncation interval [lo, hi] is empty" if self.dist == "truncnormal"
-                    else "an inverted or empty range")
-            raise StudyError(f"{where}.hi = {self.hi!r}: {what}; must be greater than "
-                             f"{where}.lo = {self.lo!r}")
-
-    @property
-    def support(self) -> tuple[float, float]:
-        """Smallest and largest value a draw can take (±inf for the normal)."""
-        if self.dist == "normal":
-            return -math.inf, math.inf
-        if self.dist == "fixed":
-            return self.value, self.value
-        return self.lo, self.hi
-
-
-#: Dispersable parameters: NAME of ``[dispersions.NAME]`` → (section, key) of the study
-#: value it replaces. NAME is ``<section>_<key>``, except the aerodynamic coefficients and
-#: the inertia entries, whose keys are unique already. Units: those of the study key.
-DISPERSABLE: dict[str, tuple[str, str]] = {
-    **{k: ("aero", k) for k in AERO_NAMES},
-    **{k: ("inertia", k) for k in ("ixx", "iyy", "izz", "ixz")},
-    **{f"disturbance_{k}": ("disturbance", k)
-       for k in ("pitch_rad_s2", "roll_rad_s2", "yaw_rad_s2", "frequency_rad_s")},
-    "noise_variance_deg2": ("noise", "variance_deg2"),
-    **{f"{s}_{ch}_deg": (s, f"{ch}_deg") for s in ("initial", "command")
-       for ch in ("alpha", "beta", "phi")},
-}
-
-#: What the characteristic plant (sim.plant = "characteristic") uses of the above.
-_CHAR_PLANT_USES = ("disturbance_pitch_rad_s2", "disturbance_frequency_rad_s",
-                    "noise_variance_deg2", "initial_alpha_deg", "command_alpha_deg")
-
-
-def _dispersions_post_init(self):
-    # The paper's ranges are the default of a uniform aero coefficient.
-    for name in AERO_NAMES:
-        d = getattr(self, name)
-        if d is not None and d.dist == "uniform" and d.lo is None and d.hi is None:
-            lo, hi = PAPER_AERO_RANGES[name]
-            object.__setattr__(self, name, dataclasses.replace(d, lo=lo, hi=hi))
-
-
-def _dispersions_check(self, where):
-    for name, d in self.items():
-        if d.dist == "uniform" and d.lo is None:
-            raise StudyError(f"{where}.{name}.lo: missing; dist = 'uniform' takes lo, hi "
-                             "(only the aero coefficients default to the paper's range)")
-
-
-def _dispersions_items(self) -> list[tuple[str, Dispersion]]:
-    """(NAME, Dispersion) of every dispersed parameter, in DISPERSABLE order."""
-    return [(n, getattr(self, n)) for n in DISPERSABLE if getattr(self, n) is not None]
-
-
-def _dispersions_names(self) -> tuple[str, ...]:
-    """NAME of every dispersed parameter (``fixed`` included), in DISPERSABLE order: the
-    parameter columns of a campaign's draw table."""
-    return tuple(n for n, _ in self.items())
-
-
-def _dispersions_random_names(self) -> tuple[str, ...]:
-    """NAMEs drawn at random (every dispersion but ``fixed``), in DISPERSABLE order: the
-    coordinates of a draw's unit-cube point, so column j of every sampler's design
-    (and of a Saltelli design's Sobol' analysis) is parameter ``random_names()[j]``."""
-    return tuple(n for n, d in self.items() if d.dist != "fixed")
-
-
-DispersionsSection = dataclasses.make_dataclass(
-    "DispersionsSection",
-    [(name, Dispersion | None, spec(None, doc=f"disperses {sec}.{key}"))
-     for name, (sec, key) in DISPERSABLE.items()],
-    frozen=True,
-    namespace={"__post_init__": _dispersions_post_init, "check": _dispersions_check,
-               "items": _dispersions_items, "names": _dispersions_names,
-               "random_names": _dispersions_random_names,
-               "__doc__": "``[dispersions.NAME]`` tables; absent: the study value is used "
-                          "in every draw.", "__module__": __name__},
-)
-
-
-def _physical_limits(study, name: str) -> list[tuple]:
-    """(lo, lo_open, hi, hi_open, reason) every value of NAME must satisfy, tightest first."""
-    sec, key = DISPERSABLE[name]
-    out = []
-    if name in ("kxx", "kyy", "kzz"):
-        out.append((None, False, 0.0, True, f"{sec}.{key} is a damping coefficient and must "
-                    f"be negative (paper range {list(PAPER_AERO_RANGES[name])})"))
-    if name in ("kxa", "kye", "kzr"):
-        out.append((0.0, True, None, False, f"{sec}.{key} is a control power and must be "
-                    f"positive (paper range {list(PAPER_AERO_RANGES[name])})"))
-    if sec in ("initial", "command"):
-        ch = key[:-len("_deg")]
-        amax = getattr(study.model, ch).angle_max_deg
-        out.append((-amax, True, amax, True, f"the constraint set is infeasible unless "
-                    f"|{sec}.{key}| < model.{ch}.angle_max_deg = {amax!r}"))
-    if name == "ixz":
-        out.append((None, False, None, False,
-                    "ixz must satisfy ixz^2 < ixx*izz (positive-definite inertia)"))
-    meta = {f.name: f.metadata for f in dataclasses.fields(getattr(study, sec))}[key]
-    lo, hi = meta.get("lo"), meta.get("hi")
-    if lo is not None or hi is not None:
-        rng = (("(-inf" if lo is None else f"{'(' if meta['lo_open'] else '['}{lo}") + ", "
-               + ("inf)" if hi is None else f"{hi}{')' if meta['hi_open'] else ']'}"))
-        out.append((lo, meta["lo_open"], hi, meta["hi_open"], f"{sec}.{key} must lie in {rng}"))
-    return out
-
-
-def _check_limit(where: str, d: Dispersion, lim: tuple) -> None:
-    lo, lo_open, hi, hi_open, why = lim
-    if d.dist == "normal":
-        raise StudyError(f"{where}.dist = 'normal': an unbounded normal admits every value, "
-                         f"but {why}; use dist = 'truncnormal' with lo, hi inside that range")
-    s_lo, s_hi = d.support
-    below = lo is not None and (s_lo <= lo if lo_open else s_lo < lo)
-    above = hi is not None and (s_hi >= hi if hi_open else s_hi > hi)
-    if d.dist == "fixed" and (below or above):
-        raise StudyError(f"{where}.value = {d.value!r}: {why}")
-    if below:
-        raise StudyError(f"{where}.lo = {s_lo!r}: the dispersed {d.dist} over [{s_lo!r}, "
-                         f"{s_hi!r}] admits values {'<=' if lo_open else '<'} {lo}, but {why}")
-    if above:
-        raise StudyError(f"{where}.hi = {s_hi!r}: the dispersed {d.dist} over [{s_lo!r}, "
-                         f"{s_hi!r}] admits values {'>=' if hi_open else '>'} {hi}, but {why}")
-
-
-def _check_dispersions(study) -> None:
-    """Every value a draw can take must be a valid study value (Study.check)."""
-    items = dict(study.dispersions.items())
-    for name, d in items.items():
-        where = f"dispersions.{name}"
-        if study.sim.plant == "characteristic" and name not in _CHAR_PLANT_USES:
-            raise StudyError(f"{where}: has no effect on sim.plant = 'characteristic', which "
-                             f"uses only {', '.join(_CHAR_PLANT_USES)}")
-        for lim in _physical_limits(study, name):
-            _check_limit(where, d, lim)
-    inertia = ("ixz", "ixx", "izz")
-    if any(k in items for k in inertia):
-        box = {k: items[k].support if k in items else (getattr(study.inertia, k),) * 2
-               for k in inertia}
-        ixz = max(abs(box["ixz"][0]), abs(box["ixz"][1]))
-        ixx, izz = box["ixx"][0], box["izz"][0]  # both > 0: the worst corner
-        if ixx * izz <= ixz ** 2:
-            name = next(k for k in inertia if k in items)
-            ranges = ", ".join(f"{k} in {list(box[k])}" for k in ("ixx", "izz", "ixz"))
-            raise StudyError(
-                f"dispersions.{name}: the inertia ranges {ranges} admit a matrix that is not "
-                f"positive definite (at ixx = {ixx!r}, izz = {izz!r}, |ixz| = {ixz!r}: "
-                f"ixx*izz = {ixx * izz:g} <= ixz^2 = {ixz ** 2:g}); every corner must satisfy "
-                "ixx*izz > ixz^2")
-
-
 @dataclass(frozen=True)
 class Study:
     study: StudyMeta = spec(StudyMeta)
@@ -462,8 +275,7 @@ class Study:
     dispersions: DispersionsSection = spec(DispersionsSection)
 
     def check(self, where):
-        chans = ("alpha",) if self.sim.plant == "characteristic" else ("alpha", "beta", "phi")
-        for ch in chans:
+        for ch in self.channels:
             prior = getattr(self.model, ch)
             cmd = getattr(self.command, f"{ch}_deg")
             init = getattr(self.initial, f"{ch}_deg")
@@ -476,11 +288,11 @@ class Study:
             raise StudyError(f"identifier.window = {self.identifier.window!r}: the window "
                              f"({self.identifier.window * self.sim.dt_s:g} s) must be shorter "
                              f"than sim.duration_s = {self.sim.duration_s!r}")
-        _check_dispersions(self)
+        check_dispersions(self)
 
     @property
     def channels(self) -> tuple[str, ...]:
-        return ("alpha",) if self.sim.plant == "characteristic" else ("alpha", "beta", "phi")
+        return channels_of(self.sim.plant)
 
     @property
     def n_steps(self) -> int:

@@ -28,6 +28,8 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Mapping
 
+from ..models.channels import rates_of, surfaces_of
+
 if TYPE_CHECKING:
     from . import Study
 
@@ -100,17 +102,22 @@ def table(study: Study) -> tuple[Requirement, ...]:
             name=f"input_{s}", column=f"max_abs_{s}_deg", bound=dmax, unit="deg",
             text=f"commanded |{sym}| ≤ {dmax:g}°", paper=_PAPER_INPUT,
             quantity=f"largest commanded |{sym}|", signal=f"{s}_cmd_deg",
-            signal_label=f"{sym} commanded", plants=_BOTH if s == "de" else nl))
+            signal_label=f"{sym} commanded", plants=_plants_with(surfaces_of, s)))
     for w, sym in (("wx", "ωx"), ("wy", "ωy"), ("wz", "ωz")):
         rows.append(Requirement(
             name=f"rate_{w}", column=f"max_abs_{w}_deg_s", bound=wmax, unit="deg/s",
             text=f"|{sym}| ≤ {wmax:g} °/s", paper=_PAPER_RATE, quantity=f"largest |{sym}|",
             signal=f"{w}_deg_s", signal_label=sym,
-            plants=_BOTH if w == "wy" else nl))
+            plants=_plants_with(rates_of, w)))
     rows.append(Requirement(name="alpha_bound", column="max_abs_alpha_deg", bound=amax,
                             unit="deg", text=f"|α| ≤ {amax:g}°", paper=_PAPER_ALPHA,
                             quantity="largest |α|", signal="alpha_deg", signal_label="α"))
     return tuple(rows)
+
+
+def _plants_with(of, name: str) -> tuple[str, ...]:
+    """Plants that have surface or rate ``name`` (the channel layout says which)."""
+    return tuple(p for p in _BOTH if name in of(p))
 
 
 def requirements(study: Study) -> tuple[Requirement, ...]:
