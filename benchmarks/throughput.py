@@ -40,7 +40,6 @@ from hmc_jax.analysis import metrics  # noqa: E402
 from hmc_jax.campaign import draws as dispersions  # noqa: E402
 from hmc_jax.loops import engine, reference as simulate, settings as assemble  # noqa: E402
 from hmc_jax.models import noise  # noqa: E402
-from hmc_jax.campaign.chunks import draw_inputs  # noqa: E402
 from hmc_jax.campaign.records import outcome_rows  # noqa: E402
 
 METRICS = ["alpha_err_deg", "phi_err_deg", "beta_max_deg", "max_abs_de_deg",
@@ -58,11 +57,11 @@ def _engine(st, batch, resolve):
     cfg = assemble.engine_config(st, resolve=resolve, theta_tol=st.lmi.theta_tol)
     ctl = assemble.controls(st)
     t0 = time.perf_counter()
-    jax.block_until_ready(engine.run_jit(cfg, ctl, batch).acc)
+    jax.block_until_ready(engine.run_jit(cfg, ctl, batch).metrics)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
     out = engine.run_jit(cfg, ctl, batch)
-    jax.block_until_ready(out.acc)
+    jax.block_until_ready(out.metrics)
     second = time.perf_counter() - t0
     return jax.tree_util.tree_map(np.asarray, out), first - second, second
 
@@ -83,7 +82,8 @@ def main(argv=None):
     seed = st.campaign.seed
     D, R = args.draws, min(args.ref_draws, args.draws)
     table = dispersions.sample(st, range(D), seed=seed, total=max(D, st.campaign.draws))
-    studies, batch = draw_inputs(st, table, list(range(D)), seed)
+    studies = [dispersions.draw_study(st, table.iloc[i]) for i in range(R)]
+    batch = dispersions.engine_draws(st, table, seed)
 
     t0 = time.perf_counter()
     ref = []

@@ -43,25 +43,23 @@ from hmc_jax.campaign import draws as dispersions  # noqa: E402
 from hmc_jax.loops import engine, settings as assemble  # noqa: E402
 from hmc_jax.models import tracking  # noqa: E402
 from hmc_jax.analysis.statistics import requirement_flags  # noqa: E402
-from hmc_jax.campaign.chunks import draw_inputs  # noqa: E402
-from hmc_jax.lmi import _jax_api as api  # noqa: E402
-from hmc_jax.lmi._jax_ipm import IPMConfig  # noqa: E402
+from hmc_jax import lmi  # noqa: E402
 from hmc_jax.campaign.records import outcome_rows  # noqa: E402
 
 METRICS = ["alpha_err_deg", "phi_err_deg", "beta_max_deg", "max_abs_de_deg",
            "max_abs_da_deg", "max_abs_dr_deg", "max_abs_wx_deg_s", "max_abs_wy_deg_s",
            "max_abs_wz_deg_s"]
-CONVERGED = api.JaxConfig(ipm=IPMConfig(max_iter=60, unroll=True))
+CONVERGED = lmi.JaxConfig(ipm=lmi.IPMConfig(max_iter=60, unroll=True))
 
 
 def _run(st, batch, resolve):
     cfg = assemble.engine_config(st, resolve=resolve, record=True)
     ctl = assemble.controls(st)
     out = engine.run_jit(cfg, ctl, batch)
-    jax.block_until_ready(out.acc)
+    jax.block_until_ready(out.metrics)
     t0 = time.perf_counter()
     out = engine.run_jit(cfg, ctl, batch)
-    jax.block_until_ready(out.acc)
+    jax.block_until_ready(out.metrics)
     run_s = time.perf_counter() - t0
     return jax.tree_util.tree_map(np.asarray, out), run_s, cfg, ctl
 
@@ -80,16 +78,16 @@ def _a_ratio(out, cfg, ctl, batch, every: int):
     cmd = np.asarray(batch.command)[d, np.asarray(engine._idx(cfg))[c]]
     ymax = np.asarray(jax.vmap(tracking.constraint_bounds)(
         np.asarray(ctl.angle_max)[c], np.asarray(ctl.rate_max)[c], cmd))
-    solve = jax.jit(jax.vmap(lambda A_, B_, x_, u_, y_, w_: api.solve(
+    solve = jax.jit(jax.vmap(lambda A_, B_, x_, u_, y_, w_: lmi.jax_solve(
         engine._problem(cfg, ctl, A_, B_, x_, u_, y_), w_, CONVERGED)[0]))
-    w0 = api.warm_init(engine._problem(cfg, ctl, jnp.asarray(A[0]), jnp.asarray(B[0]),
+    w0 = lmi.jax_warm_init(engine._problem(cfg, ctl, jnp.asarray(A[0]), jnp.asarray(B[0]),
                                        jnp.asarray(rec["x"][k[0], d[0], c[0]]),
                                        jnp.asarray(rec["umax"][k[0], d[0], c[0]]),
                                        jnp.asarray(ymax[0])))
     W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (len(k),) + v.shape), w0)
     res = solve(jnp.asarray(A), jnp.asarray(B), jnp.asarray(rec["x"][k, d, c]),
                 jnp.asarray(rec["umax"][k, d, c]), jnp.asarray(ymax), W)
-    ok = np.asarray(res.status) == api.CERTIFIED_CODE
+    ok = np.asarray(res.status) == lmi.CERTIFIED_CODE
     r = rec["a"][k, d, c][ok] / np.asarray(res.a)[ok]
     return {"n": int(ok.sum()), "median": float(np.median(r)),
             "p99": float(np.percentile(r, 99)), "max": float(r.max()), "min": float(r.min())}
@@ -129,7 +127,7 @@ def one_study(path, D, steps, iterations, a_every):
     n = st.n_steps
     table = dispersions.sample(st, range(D), seed=st.campaign.seed,
                                total=max(D, st.campaign.draws))
-    _, batch = draw_inputs(st, table, list(range(D)), st.campaign.seed)
+    batch = dispersions.engine_draws(st, table, st.campaign.seed)
     ref, ref_s, _, _ = _run(st, batch, "every_step")
     rows_e = outcome_rows(ref, st, np.arange(D))
     out = {"study": str(path), "draws": D, "steps": n,
@@ -144,9 +142,9 @@ def one_study(path, D, steps, iterations, a_every):
                                       - ref.trajectory["angles"])).max())
         out["by_iterations"][str(it)] = {
             "draw_steps_per_s": D * n / tr_s, "speedup_vs_every_step": ref_s / tr_s,
-            "fallback_share": float(tr.acc.fallback.sum() / (D * n * C)),
-            "resolve_share": float(tr.acc.resolves.sum() / (D * n * C)),
-            "uncertified_applied": int(tr.acc.uncertified_applied.sum()),
+            "fallback_share": float(tr.metrics.fallback.sum() / (D * n * C)),
+            "resolve_share": float(tr.metrics.resolves.sum() / (D * n * C)),
+            "uncertified_applied": int(tr.metrics.uncertified_applied.sum()),
             "a_ratio": _a_ratio(tr, cfg, ctl, batch, a_every),
             "a_increase_share": _a_increase_share(tr),
             "a_increase_share_every_step": _a_increase_share(ref),

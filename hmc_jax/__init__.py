@@ -1,19 +1,40 @@
 """hmc_jax: Monte Carlo robustness analysis of characteristic-model-based robust MPC
-for hypersonic reentry vehicles (Zhang, Sun & Pan 2017).
+for hypersonic reentry vehicles (Zhang, Sun & Pan 2017; docs/paper-reading.md).
 
-Modules, in the order data flows through them:
+Sub-packages, in the order data flows through them (each imports only from those
+above it, plus ``errors``, ``enums``, ``files``):
 
-- ``study``       study file (TOML) → validated, immutable configuration
-- ``params``      plant parameters (PyTrees) and the paper's ranges
-- ``plant``       6-state nonlinear attitude dynamics (pure JAX)
-- ``charmodel``   per-channel second-order characteristic model and its true values
-- ``gray_id``     1-AGO (gray) and plain least-squares identification (pure JAX)
-- ``compensation`` feedforward of the identified lumped disturbance
-- ``tracking``    integral-augmented tracking model of each channel
-- ``lmi``         mixed H2/H∞ LMI MPC step, certified (cvxpy + Clarabel reference)
-- ``controller``  one channel's identify → compensate → solve → apply step
-- ``simulate``    single-run closed loop (the reference path)
-- ``metrics``, ``plots``, ``runner``, ``cli``  outputs and the command line
+- ``study``        a study file (TOML) → validated, immutable configuration
+    ``study/_schema``  the declarative validator (keys, types, bounds, messages)
+    ``study/dispersion``  the ``[dispersions.NAME]`` schema, which NAMEs are dispersed
+    ``study/requirements``  the paper's requirements: metric, bound, unit, wording
+- ``models``       the physics and the estimators, pure JAX
+    ``params`` plant coefficients and the paper's ranges · ``plant`` 6-state attitude
+    dynamics · ``channels`` the channel layout (angles, surfaces, signs, θ names) ·
+    ``charmodel`` second-order characteristic model and its true values ·
+    ``tracking`` integral-augmented tracking model · ``compensation`` feedforward of
+    the lumped disturbance · ``gray_id`` (with ``_lstsq``) 1-AGO least squares ·
+    ``noise`` measurement noise streams · ``units``
+- ``lmi``          the mixed H2/H∞ LMI MPC step, certified: cvxpy + Clarabel reference
+                   and the jittable JAX interior-point backend (public surface in
+                   ``lmi/__init__``; ``lmi.pieces`` for benchmarks)
+- ``loops``        the two closed loops and what they share
+    ``settings`` study → radian settings of both loops · ``controller`` one channel's
+    step (reference) · ``reference`` the single-run loop (Python, cvxpy) ·
+    ``engine`` the batched loop (``lax.scan`` over time, ``vmap`` over draws) ·
+    ``trajectory`` the per-step table both loops write
+- ``campaign``     Monte Carlo campaigns
+    ``sampling`` unit-cube designs (mc, lhs, sobol, saltelli) · ``draws`` the draw
+    table and the engine's batched inputs · ``folder`` the folder protocol ·
+    ``chunks`` a chunk (or one draw) through the engine · ``records`` outcome → rows ·
+    ``run`` the ``hmc-jax campaign`` driver
+- ``analysis``     what is read back
+    ``metrics`` single-run metrics · ``statistics`` campaign statistics and intervals ·
+    ``report`` HTML/Markdown/JSON report · ``compare`` two campaigns · ``replay`` one
+    draw rerun · ``plots`` single-run figures · ``tables``
+- ``runner``, ``cli``  the ``hmc-jax run`` writer and the command line on top
+- ``errors`` every exception · ``enums`` statuses as data under jit · ``files``
+  atomic writes
 """
 __version__ = "0.1.0"
 

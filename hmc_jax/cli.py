@@ -50,7 +50,7 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_campaign(args) -> int:
-    from .campaign.chunks import run_campaign
+    from .campaign.run import run_campaign
     traj = [int(t) for t in args.trajectories.split(",") if t.strip()] if args.trajectories else []
     out = args.out
     if out is None:  # default: runs/<study name>/ (the study is validated here first)

@@ -16,7 +16,7 @@ def tiny_campaign(tmp_path_factory):
     draws 0, 1 and 4 stored; shared by the campaign, replay and report tests."""
     import pandas as pd
 
-    from hmc_jax.campaign.chunks import run_campaign
+    from hmc_jax.campaign.run import run_campaign
     out = tmp_path_factory.mktemp("camp") / "tiny"
     path = run_campaign(TINY, out, progress=False, trajectories=[0, 1, 4])
     return out, pd.read_parquet(path)

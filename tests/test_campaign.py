@@ -12,7 +12,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from hmc_jax.campaign.chunks import CampaignError, run_campaign
+from hmc_jax.campaign.run import run_campaign
+from hmc_jax.errors import CampaignError
 from hmc_jax.cli import main
 
 TINY = Path(__file__).parent / "data" / "mc_tiny.toml"

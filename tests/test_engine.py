@@ -18,7 +18,6 @@ from hmc_jax.campaign import draws as dispersions
 from hmc_jax.analysis import metrics
 from hmc_jax.models import noise
 from hmc_jax import study
-from hmc_jax.campaign.chunks import draw_inputs
 from hmc_jax.campaign.records import outcome_rows
 
 TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
@@ -28,7 +27,8 @@ TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
 def setup():
     st = study.load(TINY)
     table = dispersions.sample(st, range(3), seed=7, total=6)
-    studies, batch = draw_inputs(st, table, [0, 1, 2], seed=7)
+    studies = [dispersions.draw_study(st, table.iloc[i]) for i in range(3)]
+    batch = dispersions.engine_draws(st, table, seed=7)
     cfg = assemble.engine_config(st, resolve="every_step", record=True)
     ctl = assemble.controls(st)
     out = engine.run_jit(cfg, ctl, batch)
@@ -53,8 +53,8 @@ def test_batch_equals_single_runs_of_the_reference_path(setup):
 def test_second_batch_compiles_nothing(setup):
     st, table, studies, batch, cfg, ctl, out = setup
     n0 = engine.run_jit._cache_size()
-    _, batch2 = draw_inputs(st, dispersions.sample(st, range(3, 6), seed=7, total=6),
-                            [3, 4, 5], seed=7)
+    batch2 = dispersions.engine_draws(st, dispersions.sample(st, range(3, 6), seed=7, total=6),
+                                      seed=7)
     engine.run_jit(cfg, ctl, batch2)
     assert engine.run_jit._cache_size() == n0
 
@@ -70,8 +70,8 @@ def test_a_failing_draw_is_a_row_not_a_crash(setup):
     assert int(out2.status[1]) != engine.DRAW_OK
     for i in (0, 2):
         assert int(out2.status[i]) == int(out.status[i])
-        np.testing.assert_allclose(np.asarray(out2.acc.err_after[i]),
-                                   np.asarray(out.acc.err_after[i]), rtol=1e-9)
+        np.testing.assert_allclose(np.asarray(out2.metrics.err_after[i]),
+                                   np.asarray(out.metrics.err_after[i]), rtol=1e-9)
     _ = jax
 
 
@@ -79,8 +79,8 @@ def test_cached_policy_resolves_less_and_still_meets_the_bounds(setup):
     st, table, studies, batch, cfg, ctl, out = setup
     cfg_c = cfg._replace(resolve="cached")
     outc = engine.run_jit(cfg_c, ctl, batch)
-    res_every = np.asarray(out.acc.resolves).sum()
-    res_cached = np.asarray(outc.acc.resolves).sum()
+    res_every = np.asarray(out.metrics.resolves).sum()
+    res_cached = np.asarray(outc.metrics.resolves).sum()
     assert res_cached < res_every
     rows = outcome_rows(outc, st, np.arange(3))
     assert (rows["max_abs_de_deg"] <= 30.0).all()
@@ -119,7 +119,7 @@ def test_tracking_applies_only_certified_gains_and_matches_every_step(setup):
     st, table, studies, batch, cfg, ctl, out = setup
     cfg_t = cfg._replace(resolve="tracking")
     outt = engine.run_jit(cfg_t, ctl, batch)
-    acc = outt.acc
+    acc = outt.metrics
     assert int(np.asarray(acc.uncertified_applied).sum()) == 0
     assert int(np.asarray(acc.uncertified).sum()) == 0
     n_steps = cfg.n_steps

@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from ..models.channels import MODEL_PARAMS
 from . import statistics as analysis
 from .tables import markdown_table
 from ..files import write_json, write_text
@@ -50,7 +51,7 @@ def compare(dir_a: str | Path, dir_b: str | Path) -> dict:
     """The comparison, JSON-ready (``requirements`` and ``metrics`` lists)."""
     da, sa, ma = analysis.load_campaign(dir_a)
     db, sb, mb = analysis.load_campaign(dir_b)
-    pa, pb = analysis.dispersed_columns(da), analysis.dispersed_columns(db)
+    pa, pb = analysis.dispersed_columns(da, sa), analysis.dispersed_columns(db, sb)
     paired = _paired(da, db, pa, pb)
     da, db = da.sort_values("draw", ignore_index=True), db.sort_values("draw", ignore_index=True)
     fa, fb = analysis.requirement_flags(da, sa), analysis.requirement_flags(db, sb)
@@ -82,16 +83,19 @@ def compare(dir_a: str | Path, dir_b: str | Path) -> dict:
                      "p90_a": float(np.percentile(xm, 90)) if len(xm) else None,
                      "p90_b": float(np.percentile(ym, 90)) if len(ym) else None,
                      "test": test, "p_value": p, "significant": bool(p < ALPHA)})
-    # identification accuracy side by side: |θ̂ − θ| of (f1, f2, g) per channel
+    # identification accuracy side by side: |θ̂ − θ| of (f1, f2, g) per channel (the
+    # prior's mismatch, not an identification error, where a study holds them)
     ident = []
     for ch in [c for c in sa.channels if c in sb.channels]:
-        for p_ in ("f1", "f2", "g"):
+        for p_ in MODEL_PARAMS:
             h, t = f"{ch}_{p_}_hat", f"{ch}_{p_}_true"
             if not all(c in d.columns for d in (da, db) for c in (h, t)):
                 continue
             ea, eb = (np.abs(d[h] - d[t]).to_numpy(float) for d in (da, db))
             _, _, test, pv = _location_test(ea, eb, paired)
             ident.append({"channel": ch, "parameter": p_,
+                          "what_a": analysis.model_error_label(sa),
+                          "what_b": analysis.model_error_label(sb),
                           "abs_error_median_a": float(np.nanmedian(ea)),
                           "abs_error_median_b": float(np.nanmedian(eb)), "test": test,
                           "p_value": pv, "significant": bool(pv < ALPHA)})
@@ -114,7 +118,8 @@ def write_compare(dir_a, dir_b, out: str | Path | None = None) -> dict[str, Path
           f"{res['lines_tested']} lines, no multiplicity correction.", "",
           "## Requirements", "", markdown_table(req.drop(columns=["ci_a", "ci_b"])), "",
           "## Metrics", "", markdown_table(met), "",
-          "## Identification: |estimate − true| at the end of the run", "",
+          "## Characteristic model: |model − true| at the end of the run (what_a, what_b: "
+          "identified or the held prior)", "",
           (markdown_table(pd.DataFrame(res["identification"])) if res["identification"]
            else "(none)"),
           ""]

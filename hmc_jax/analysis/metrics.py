@@ -25,6 +25,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from ..models.channels import MODEL_PARAMS, PARAM_NAMES, RATES, SURFACES, rates_of, surfaces_of
 from ..study import Study
 from ..study.requirements import claims
 
@@ -46,13 +47,13 @@ def compute(traj: pd.DataFrame, study: Study) -> dict:
     m["beta_max_deg"] = _maxabs(traj["beta_deg"]) if nonlinear else None
     m["beta_max_after_settle_deg"] = _maxabs(after["beta_deg"]) if nonlinear else None
     m["max_abs_alpha_deg"] = _maxabs(traj["alpha_deg"])
-    for s in ("de", "da", "dr"):
-        used = nonlinear or s == "de"
+    for s in SURFACES:
+        used = s in surfaces_of(study.sim.plant)
         m[f"max_abs_{s}_deg"] = _maxabs(traj[f"{s}_cmd_deg"]) if used else None
-    for w in ("wx", "wy", "wz"):
-        used = nonlinear or w == "wy"
+    for w in RATES:
+        used = w in rates_of(study.sim.plant)
         m[f"max_abs_{w}_deg_s"] = _maxabs(traj[f"{w}_deg_s"]) if used else None
-    cmd = traj[[f"{s}_cmd_deg" for s in ("da", "de", "dr")]].abs().to_numpy()
+    cmd = traj[[f"{s}_cmd_deg" for s in SURFACES]].abs().to_numpy()
     m["saturated_steps"] = int(np.sum(np.any(cmd > dmax, axis=1)))
 
     per = {}
@@ -72,8 +73,8 @@ def compute(traj: pd.DataFrame, study: Study) -> dict:
 
     last = traj.iloc[-1]
     m["identified"] = {
-        ch: {**{p: float(last[f"{ch}_{p}_hat"]) for p in ("f1", "f2", "g", "m1", "m2", "delta")},
-             **{f"{p}_true": float(last[f"{ch}_{p}_true"]) for p in ("f1", "f2", "g")}}
+        ch: {**{p: float(last[f"{ch}_{p}_hat"]) for p in PARAM_NAMES},
+             **{f"{p}_true": float(last[f"{ch}_{p}_true"]) for p in MODEL_PARAMS}}
         for ch in chans}
     m["claims"] = claims(m, study)
     return _clean(m)

@@ -21,6 +21,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from ..models.channels import MODEL_PARAMS  # noqa: E402
 from ..study import Study  # noqa: E402
 from ..study.requirements import Requirement, requirements  # noqa: E402
 
@@ -155,7 +156,7 @@ def write_figures(traj: pd.DataFrame, study: Study, out: Path) -> list[str]:
     fig, axs = plt.subplots(3, len(chans), figsize=(4 * len(chans), 7), squeeze=False,
                             sharex=True)
     for j, ch in enumerate(chans):
-        for i, p in enumerate(("f1", "f2", "g")):
+        for i, p in enumerate(MODEL_PARAMS):
             ax = axs[i, j]
             ax.plot(t, traj[f"{ch}_{p}_hat"], lw=1, label="identified")
             ax.plot(t, traj[f"{ch}_{p}_true"], "k:", label="true")

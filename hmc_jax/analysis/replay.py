@@ -10,15 +10,17 @@ row, the replayed row and their largest difference) and the single-run figures.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from ..campaign import draws as dispersions
-from .statistics import AnalysisError, load_campaign
-from ..campaign.chunks import replay_run
+from ..campaign.chunks import run_draw
+from ..campaign.draws import draw_study, sample
+from ..errors import AnalysisError
+from ..files import replace_folder, write_json, write_parquet
+from .plots import write_figures
+from .statistics import load_campaign
 
 #: the replayed row must reproduce every numeric metric to this absolute tolerance
 TOLERANCE = 1e-9
@@ -34,11 +36,11 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
         raise AnalysisError(f"--draw = {draw!r}: the campaign has draws 0 to {n - 1}")
     stored = df.loc[df["draw"] == int(draw)].iloc[0]
     seed = int(stored["seed"])
-    table = dispersions.sample(study, range(n), seed=seed, total=n)
+    table = sample(study, range(n), seed=seed, total=n)
     size, index = 1, 0
     if not alone and "batch_size" in df.columns:
         size, index = int(stored["batch_size"]), int(stored["batch_index"])
-    row, traj = replay_run(study, table, int(draw), seed, batch_size=size, batch_index=index)
+    row, traj = run_draw(study, table, int(draw), seed, batch_size=size, batch_index=index)
     new = row.iloc[0]
     diffs = {}
     for c in row.columns:
@@ -58,12 +60,14 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
               "replayed_row": {k: (v.item() if hasattr(v, "item") else v)
                                for k, v in new.items()}}
     out = Path(out) if out is not None else folder / "replay" / f"draw-{int(draw):06d}"
-    out.mkdir(parents=True, exist_ok=True)
-    traj.to_parquet(out / "trajectory.parquet", index=False)
-    if figures:
-        from ..campaign.draws import draw_study
-        from .plots import write_figures
-        result["figures"] = write_figures(traj, draw_study(study, table.iloc[int(draw)]), out)
-    (out / "replay.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
+
+    def fill(tmp: Path):
+        write_parquet(tmp / "trajectory.parquet", traj)
+        if figures:
+            result["figures"] = write_figures(traj, draw_study(study, table.iloc[int(draw)]),
+                                              tmp)
+        write_json(tmp / "replay.json", result)
+
+    replace_folder(out, fill)  # the replay folder appears whole, or not at all
     result["out"] = str(out)
     return result

@@ -34,7 +34,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ..errors import HmcError
+from ..errors import AnalysisError  # noqa: F401  (raised here; importable from here)
+from ..models.channels import MODEL_PARAMS
 from ..study import Study, load
 from ..study.requirements import Requirement, requirements
 
@@ -44,10 +45,6 @@ PERCENTILES = (50.0, 90.0, 99.0, 99.73)
 REQUIRED_COLUMNS = ("draw", "seed", "status", "passed", "alpha_err_deg", "max_abs_alpha_deg",
                     "max_abs_de_deg", "max_abs_wy_deg_s", "lmi_resolves",
                     "lmi_fallback_steps", "lmi_uncertified_steps")
-
-
-class AnalysisError(HmcError):
-    """A folder or table that cannot be analysed (exit 2)."""
 
 
 # ----------------------------------------------------------------------------- loading
@@ -88,11 +85,15 @@ def check_table(df: pd.DataFrame, n: int | None = None) -> None:
         raise AnalysisError(f"draws table: {len(df)} rows, the manifest says {n} draws")
 
 
-def dispersed_columns(df: pd.DataFrame) -> list[str]:
-    """Names of the dispersed parameters (the columns between ``seed`` and ``status``)."""
-    cols = list(df.columns)
-    i, j = cols.index("seed"), cols.index("status")
-    return [c for c in cols[i + 1:j] if df[c].nunique() > 1]
+def dispersed_columns(df: pd.DataFrame, study: Study) -> list[str]:
+    """The randomly drawn parameters of the campaign (``study.dispersions.random_names()``,
+    the sampler's column order), as columns of its table; AnalysisError if one is missing."""
+    names = list(study.dispersions.random_names())
+    missing = [c for c in names if c not in df.columns]
+    if missing:
+        raise AnalysisError(f"draws table: no column {missing[0]!r}, which the study "
+                            "disperses (a table of another study?)")
+    return names
 
 
 # ----------------------------------------------------------------------------- intervals
@@ -211,16 +212,22 @@ def lmi_health(df: pd.DataFrame, study: Study) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
+def model_error_label(study: Study) -> str:
+    """What ``{ch}_{p}_hat − {ch}_{p}_true`` of (f1, f2, g) is in this study's table: an
+    identification error, or the prior's mismatch when the identifier holds them."""
+    return ("identified − true" if study.identifier.estimate == "all"
+            else "prior (held, not identified) − true")
+
+
 def identification(df: pd.DataFrame, study: Study) -> pd.DataFrame:
     """Final (f1, f2, g) of the controller's model against the true characteristic model,
     per channel. ``what`` says which model that is: "identified − true" when the study
     identifies them (``identifier.estimate = "all"``), else the prior's mismatch, "prior
     (held, not identified) − true" (``"disturbance"`` and ``"none"`` hold f1, f2, g)."""
-    what = ("identified − true" if study.identifier.estimate == "all"
-            else "prior (held, not identified) − true")
+    what = model_error_label(study)
     out = []
     for ch in study.channels:
-        for p in ("f1", "f2", "g"):
+        for p in MODEL_PARAMS:
             h, t = f"{ch}_{p}_hat", f"{ch}_{p}_true"
             if h not in df.columns or t not in df.columns:
                 continue
@@ -313,7 +320,7 @@ def summary(folder: str | Path, loaded=None) -> dict:
     ``load_campaign(folder)`` triple, when the caller has it already."""
     df, st, manifest = loaded if loaded is not None else load_campaign(folder)
     flags = requirement_flags(df, st)
-    params = dispersed_columns(df)
+    params = dispersed_columns(df, st)
     metrics = metric_columns(df, st)
     fail = (~flags["all"]).astype(float)
     sens = sensitivity(df.assign(failure=fail), params, metrics + ["failure"]) if params else \
@@ -330,16 +337,11 @@ def summary(folder: str | Path, loaded=None) -> dict:
         "dispersed": params,
         "sensitivity": sens.to_dict("records"),
         "top_sensitivities": top_sensitivities(sens, 3),
-        "sobol": (sobol_indices(df.assign(failure=fail), _design_order(st),
+        "sobol": (sobol_indices(df.assign(failure=fail), list(st.dispersions.random_names()),
                                 metrics + ["failure"], seed=0).to_dict("records")
                   if manifest.get("identity", {}).get("sampler") == "saltelli" else None),
         "worst_draws": worst_draws(df, st, folder).to_dict("records"),
     }
-
-
-def _design_order(study: Study) -> list[str]:
-    """Dispersed names in the sampler's column order (non-fixed, study order)."""
-    return [n for n, d in study.dispersions.items() if d.dist != "fixed"]
 
 
 def top_sensitivities(sens: pd.DataFrame, k: int = 3) -> list[dict]:

@@ -7,7 +7,9 @@
 - :func:`draw_study` — the study of one draw (values substituted), for the single-run
   reference path :func:`hmc_jax.loops.reference.simulate`.
 - :func:`batched_plant_params`, :func:`batch_axes`, :func:`draw_inputs` — the same
-  values as PyTrees with a leading batch axis, for the vmapped engine.
+  values as PyTrees with a leading batch axis, for the vmapped engine;
+  :func:`engine_draws` — a chunk's whole :class:`~hmc_jax.loops.engine.Draw` batch,
+  column-wise in one call (no per-draw study is built).
 
 Names, distributions, validation and the determinism scheme: docs/dispersions.md.
 """
@@ -17,12 +19,19 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
 from . import sampling as _sampling
+from ..errors import SamplingError
+from ..loops.engine import Draw
+from ..loops.settings import plant_params
+from ..models import noise
+from ..models.channels import CHANNELS
+from ..models.charmodel import ChannelModel
 from ..models.params import AERO_NAMES, AeroCoeffs, Inertia, PlantParams
-from ..loops.reference import plant_params
 from ..study import DISPERSABLE, MAX_DRAWS, Study
 from ..models.units import DEG
 
@@ -31,7 +40,6 @@ _INERTIA = ("ixx", "iyy", "izz", "ixz")
 #: NAME of each disturbance amplitude, in PlantParams.moment_amp order (roll, pitch, yaw).
 _AMPLITUDES = ("disturbance_roll_rad_s2", "disturbance_pitch_rad_s2",
                "disturbance_yaw_rad_s2")
-_ANGLES = ("alpha", "beta", "phi")
 
 
 def dispersed(study: Study) -> tuple[str, ...]:
@@ -43,16 +51,16 @@ def _indices(draws, sampler: str, total: int) -> np.ndarray:
     idx = list(draws)
     if any(isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer))
            for i in idx):
-        raise ValueError(f"draws = {draws!r}: draw indices must be integers")
+        raise SamplingError(f"draws = {draws!r}: draw indices must be integers")
     idx = np.asarray(idx, dtype=np.int64).reshape(-1)
     if idx.size and (idx.min() < 0 or idx.max() >= MAX_DRAWS):
-        raise ValueError(f"draws: indices must lie in [0, {MAX_DRAWS}), got "
+        raise SamplingError(f"draws: indices must lie in [0, {MAX_DRAWS}), got "
                          f"{int(idx.min())} .. {int(idx.max())}")
     if sampler == "lhs" and idx.size and idx.max() >= total:
-        raise ValueError(f"draws: index {int(idx.max())} is outside the Latin hypercube of "
+        raise SamplingError(f"draws: index {int(idx.max())} is outside the Latin hypercube of "
                          f"{total} points (campaign.draws); indices must lie in [0, {total})")
     if len(np.unique(idx)) != idx.size:
-        raise ValueError("draws: indices must be unique")
+        raise SamplingError("draws: indices must be unique")
     return idx
 
 
@@ -69,10 +77,10 @@ def sample(study: Study, draws: Sequence[int] | range, *, seed: int | None = Non
     total = camp.draws if total is None else total
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) \
             or not 0 <= seed < 2 ** 32:
-        raise ValueError(f"seed = {seed!r}: must be an integer in [0, 2**32)")
+        raise SamplingError(f"seed = {seed!r}: must be an integer in [0, 2**32)")
     if isinstance(total, bool) or not isinstance(total, (int, np.integer)) \
             or not 1 <= total <= MAX_DRAWS:
-        raise ValueError(f"total = {total!r}: must be an integer in [1, {MAX_DRAWS}]")
+        raise SamplingError(f"total = {total!r}: must be an integer in [1, {MAX_DRAWS}]")
     idx = _indices(draws, camp.sampler, int(total))
     items = study.dispersions.items()
     random_names = study.dispersions.random_names()
@@ -88,7 +96,7 @@ def _value(row, name: str) -> float:
     try:
         return float(row[name])
     except KeyError:
-        raise ValueError(f"row has no column {name!r}, which the study disperses") from None
+        raise SamplingError(f"row has no column {name!r}, which the study disperses") from None
 
 
 def draw_study(study: Study, row: Mapping | pd.Series) -> Study:
@@ -110,7 +118,7 @@ def _columns(study: Study, table: pd.DataFrame) -> dict[str, np.ndarray]:
     """(B,) float column of every dispersed NAME."""
     missing = [n for n in dispersed(study) if n not in table]
     if missing:
-        raise ValueError(f"table has no column {missing[0]!r}, which the study disperses")
+        raise SamplingError(f"table has no column {missing[0]!r}, which the study disperses")
     return {n: np.asarray(table[n], dtype=float) for n in dispersed(study)}
 
 
@@ -171,6 +179,21 @@ class DrawInputs(NamedTuple):
     sigma: np.ndarray      # (B,) measurement-noise standard deviation, rad
 
 
+def engine_draws(study: Study, table: pd.DataFrame, seed: int) -> Draw:
+    """The engine's batch of every row of ``table`` (in row order; a row may repeat, as
+    the padding of a last chunk does), built column-wise in one call: the plant,
+    initial angles, commands and noise level of :func:`draw_inputs`, the study's true
+    characteristic model (not dispersable) and each draw's noise key
+    ``noise.run_key(seed, draw)``."""
+    d = draw_inputs(study, table)
+    b, cm = len(table), study.charmodel
+    batch = Draw(params=d.params,
+                 charmodel=ChannelModel(*(np.full(b, float(v)) for v in (cm.f1, cm.f2, cm.g))),
+                 angles0=d.angles0, command=d.command, sigma=d.sigma,
+                 key=noise.run_keys(seed, d.draw))
+    return jax.tree_util.tree_map(jnp.asarray, batch)  # device arrays, one transfer
+
+
 def draw_inputs(study: Study, table: pd.DataFrame) -> DrawInputs:
     """Plant, initial angles, commands and noise level of every row of ``table``."""
     cols, b = _columns(study, table), len(table)
@@ -180,7 +203,7 @@ def draw_inputs(study: Study, table: pd.DataFrame) -> DrawInputs:
 
     def angles(sec):
         s = getattr(study, sec)
-        return np.stack([col(f"{sec}_{ch}_deg", getattr(s, f"{ch}_deg")) for ch in _ANGLES],
+        return np.stack([col(f"{sec}_{ch}_deg", getattr(s, f"{ch}_deg")) for ch in CHANNELS],
                         axis=-1) * DEG
 
     draw = (np.asarray(table["draw"], dtype=np.int64) if "draw" in table
@@ -194,4 +217,4 @@ def draw_inputs(study: Study, table: pd.DataFrame) -> DrawInputs:
 
 
 __all__ = ["NAMES", "dispersed", "sample", "draw_study", "batched_plant_params",
-           "batch_axes", "DrawInputs", "draw_inputs"]
+           "batch_axes", "DrawInputs", "draw_inputs", "engine_draws"]

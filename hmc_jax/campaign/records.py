@@ -2,7 +2,7 @@
 
 Column names and definitions are those of ``metrics.json`` (:mod:`hmc_jax.analysis.metrics`),
 in degrees at this edge; channels a plant does not simulate are NaN. ``passed`` is
-the conjunction of the paper's claims (:func:`hmc_jax.analysis.metrics.claims`).
+the conjunction of the paper's claims (:func:`hmc_jax.study.requirements.claims`).
 """
 from __future__ import annotations
 
@@ -11,36 +11,45 @@ import math
 import numpy as np
 import pandas as pd
 
+from ..enums import Enumeration
 from ..loops import engine
-from ..study.requirements import claims
-from ..study import Study
+from ..models.channels import MODEL_PARAMS, PARAM_NAMES, RATES, SURFACES, rates_of, surfaces_of
 from ..models.units import RAD
+from ..study import Study
+from ..study.requirements import claims
 
-_ANGLES = ("alpha", "beta", "phi")
-_SURF = ("da", "de", "dr")     # plant input order
-_RATES = ("wx", "wy", "wz")    # plant state order
+#: ``status`` of a row of the draw table: the engine's draw statuses, and ``error`` for
+#: a chunk whose program raised (its exception text is in the ``error`` column).
+ROW_STATUS = Enumeration(
+    "draw table",
+    **dict(engine.DRAW_STATUS.items()),
+    error="the chunk holding this draw raised (see the error column); the draw has no "
+          "metrics and fails every requirement",
+)
+ERROR = ROW_STATUS.name(ROW_STATUS.ERROR)
 
 
 def outcome_rows(out: engine.Outcome, study: Study, draws: np.ndarray) -> pd.DataFrame:
     """One row per draw of a batch outcome (numpy arrays on the host)."""
-    acc = out.acc
+    acc = out.metrics
     chans = study.channels
     nonlinear = study.sim.plant == "nonlinear"
+    surfaces, rates = surfaces_of(study.sim.plant), rates_of(study.sim.plant)
     nan = float("nan")
     rows = []
     for i, d in enumerate(np.asarray(draws)):
-        r: dict = {"draw": int(d), "status": engine.DRAW_STATUS[int(out.status[i])]}
+        r: dict = {"draw": int(d), "status": ROW_STATUS.name(out.status[i])}
         err = np.asarray(acc.err_after[i]) * RAD
         r["alpha_err_deg"] = float(err[0])
         r["phi_err_deg"] = float(err[2]) if nonlinear else nan
         r["beta_max_deg"] = float(acc.max_abs_angle[i][1] * RAD) if nonlinear else nan
         r["beta_max_after_settle_deg"] = float(err[1]) if nonlinear else nan
         r["max_abs_alpha_deg"] = float(acc.max_abs_angle[i][0] * RAD)
-        for j, s in enumerate(_SURF):
-            used = nonlinear or s == "de"
+        for j, s in enumerate(SURFACES):
+            used = s in surfaces
             r[f"max_abs_{s}_deg"] = float(acc.max_abs_delta[i][j] * RAD) if used else nan
-        for j, w in enumerate(_RATES):
-            used = nonlinear or w == "wy"
+        for j, w in enumerate(RATES):
+            used = w in rates
             r[f"max_abs_{w}_deg_s"] = float(acc.max_abs_rate[i][j] * RAD) if used else nan
         r["saturated_steps"] = int(acc.saturated[i])
         r["lmi_fallback_steps"] = int(np.sum(acc.fallback[i]))
@@ -53,9 +62,9 @@ def outcome_rows(out: engine.Outcome, study: Study, draws: np.ndarray) -> pd.Dat
             r[f"{ch}_uncertified_steps"] = int(acc.uncertified[i][c])
             r[f"{ch}_resolves"] = int(acc.resolves[i][c])
             r[f"{ch}_budget_hits"] = int(acc.budget_hits[i][c])
-            for p, name in enumerate(("f1", "f2", "g", "m1", "m2", "delta")):
+            for p, name in enumerate(PARAM_NAMES):
                 r[f"{ch}_{name}_hat"] = float(out.theta[i][c][p])
-            for p, name in enumerate(("f1", "f2", "g")):
+            for p, name in enumerate(MODEL_PARAMS):
                 r[f"{ch}_{name}_true"] = float(out.truth[i][c][p])
         m = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()}
         cl = claims(m, study)

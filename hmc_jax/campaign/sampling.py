@@ -31,6 +31,8 @@ import numpy as np
 from scipy import stats
 from scipy.stats import qmc
 
+from ..errors import SamplingError
+
 #: Unit-cube coordinates are clipped to [TINY, 1 − TINY], so inverse CDFs stay finite
 #: (a scrambled Sobol' or mc coordinate can be exactly 0).
 TINY = 2.0 ** -53
@@ -98,9 +100,9 @@ def lhs_points(seed: int, draws: np.ndarray, d: int, total: int) -> np.ndarray:
 
 
 def saltelli_base(d: int, total: int) -> int:
-    """``N`` of a Saltelli design of ``total`` rows in ``d`` dimensions, or ValueError."""
+    """``N`` of a Saltelli design of ``total`` rows in ``d`` dimensions, or SamplingError."""
     if d < 1 or total % (d + 2):
-        raise ValueError(f"campaign.draws = {total!r}: the 'saltelli' sampler needs a "
+        raise SamplingError(f"campaign.draws = {total!r}: the 'saltelli' sampler needs a "
                          f"multiple of d + 2 = {d + 2} (d = {d} dispersed parameters), for "
                          f"instance {(d + 2) * 2 ** max(int(np.log2(max(total, 1) / (d + 2))), 1)}")
     return total // (d + 2)
@@ -132,7 +134,7 @@ def unit_points(sampler: str, seed: int, draws: np.ndarray, names: tuple[str, ..
         u = (_saltelli_design(seed, len(names), total)[np.asarray(draws)] if len(draws)
              else np.zeros((0, len(names))))
     else:
-        raise ValueError(f"sampler {sampler!r}: must be 'mc', 'lhs', 'sobol' or 'saltelli'")
+        raise SamplingError(f"sampler {sampler!r}: must be 'mc', 'lhs', 'sobol' or 'saltelli'")
     return np.clip(u, TINY, 1.0 - TINY)
 
 
@@ -149,5 +151,5 @@ def ppf(dispersion, u: np.ndarray) -> np.ndarray:
     elif d.dist == "fixed":
         return np.full(np.shape(u), float(d.value))
     else:
-        raise ValueError(f"dist {d.dist!r}: unknown")
+        raise SamplingError(f"dist {d.dist!r}: unknown")
     return np.clip(x, d.lo, d.hi)  # rounding never leaves the validated range

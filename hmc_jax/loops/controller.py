@@ -57,7 +57,7 @@ class StepInfo(NamedTuple):
     id_cond: float
     uc: float             # feedforward, rad
     umax: float           # bound left for δ1, rad
-    lmi_status: str       # an lmi status, or "input_infeasible" when umax ≤ 0
+    lmi_status: str       # a name of lmi.LMI_STATUS (input_infeasible when umax ≤ 0)
     lmi_a: float
     lmi_min_eig: float
     K: np.ndarray         # (3,) gain actually used
@@ -105,7 +105,7 @@ class ChannelController:
         A, B, _ = (np.asarray(m) for m in tracking.augmented_system(f1, f2, g, s.dt))
         t0 = time.perf_counter()
         if s.input_bound and umax <= 0.0:
-            status, a, min_eig = "input_infeasible", float("nan"), float("nan")
+            status, a, min_eig = lmi.INPUT_INFEASIBLE, float("nan"), float("nan")
         else:
             kw = {}
             if s.gamma is not None:

@@ -15,7 +15,7 @@ x(k) = [e, ỹ(k−1), ỹ(k)] (``every_step``), or reuse the last certified sol
 (``cached``) while the model parameters of θ̂ that enter the LMI (f1, f2, g) stay within
 ``theta_tol`` (relative) of those it was solved for and the cached point still strictly
 satisfies every LMI of this step's problem (Cholesky pivots,
-:func:`~hmc_jax.lmi._jax_api.still_feasible`): that holds the state inside the invariant
+:func:`~hmc_jax.lmi.still_feasible`): that holds the state inside the invariant
 ellipsoid, xᵀQ⁻¹x ≤ 1 − γ²dmax/a, and the input bound X₀ ≤ umax² for the current umax
 → keep the last certified gain if the step is not certified (Theorem 2) → u = Kx + uc,
 saturate, plant step.
@@ -35,17 +35,22 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..models import channels as layout
 from ..models import charmodel, compensation, gray_id, noise, plant, tracking
-from ..lmi import _jax_api as lmi_jax
-from ..lmi import _jax_track as lmi_track
-from ..lmi._jax_problem import problem_from_arrays
+from .. import lmi
+from ..enums import Enumeration
 from ..models.params import PlantParams
 
-CHANNEL_INDEX = {"alpha": 0, "beta": 1, "phi": 2}
-#: status codes of a draw (data, per element of the batch)
-DRAW_OK, DRAW_NONFINITE, DRAW_DIVERGED, DRAW_NEVER_CERTIFIED = 0, 1, 2, 3
-DRAW_STATUS = {DRAW_OK: "ok", DRAW_NONFINITE: "nonfinite", DRAW_DIVERGED: "diverged",
-               DRAW_NEVER_CERTIFIED: "never_certified"}
+#: Status of a draw (an int32 code per element of the batch; names in the draw table).
+DRAW_STATUS = Enumeration(
+    "draw",
+    ok="the run finished with a finite state and at least one certified gain per channel",
+    nonfinite="the plant state became NaN or infinite (frozen from then on)",
+    diverged="an attitude angle left ±90°, where the attitude model loses its meaning",
+    never_certified="a channel never had a certified LMI gain: its input was the "
+                    "initial zero gain throughout",
+)
+DRAW_OK, DRAW_NONFINITE, DRAW_DIVERGED, DRAW_NEVER_CERTIFIED = range(len(DRAW_STATUS))
 _DIVERGED_RAD = jnp.pi / 2  # |angle| beyond 90°: the attitude model has left its meaning
 
 
@@ -68,10 +73,10 @@ class EngineConfig(NamedTuple):
     trim: bool
     resolve: str                      # "every_step" | "cached" | "tracking"
     theta_tol: float
-    solver: lmi_jax.JaxConfig
+    solver: lmi.JaxConfig
     record: bool = False              # also return per-step trajectories
     cache_capacity: int = 0           # cached/tracking: instances per solve slice (0: auto)
-    track: lmi_track.TrackConfig = lmi_track.TrackConfig()  # tracking: the Newton steps
+    track: lmi.TrackConfig = lmi.TrackConfig()  # tracking: the Newton steps
 
 
 class Controls(NamedTuple):
@@ -108,7 +113,7 @@ class Cached(NamedTuple):
     X0: jnp.ndarray                   # (C, 1, 1) Kothare's X₀ (zeros without input bound)
 
 
-class Channels(NamedTuple):
+class ControllerState(NamedTuple):
     """Controller state of all channels of one draw, stacked over channels (C, ...)."""
 
     window: gray_id.Window
@@ -118,11 +123,11 @@ class Channels(NamedTuple):
     K: jnp.ndarray                    # (C, 3) gain in use (last certified)
     certified_once: jnp.ndarray       # (C,) bool: K and ``cache`` hold a certified solution
     cache: Cached
-    warm: lmi_jax.WarmStart           # solver warm start (C, ...)
-    track: lmi_track.TrackState | None  # tracking: the carried iterate (C, ...); else None
+    warm: lmi.WarmStart           # solver warm start (C, ...)
+    track: lmi.TrackState | None  # tracking: the carried iterate (C, ...); else None
 
 
-class Acc(NamedTuple):
+class RunningMetrics(NamedTuple):
     """Running metrics of one draw (see hmc_jax.analysis.metrics for the definitions)."""
 
     err_after: jnp.ndarray            # (3,) max |y − y_c| of α, β, φ after settling
@@ -141,8 +146,8 @@ class Acc(NamedTuple):
 
 class Carry(NamedTuple):
     plant: jnp.ndarray                # nonlinear: (6,) state; characteristic: (2,) [y, y_prev]
-    ch: Channels
-    acc: Acc
+    controller: ControllerState
+    metrics: RunningMetrics
     y_meas: jnp.ndarray               # (3,) angles the feedback sees at this step
     y_id: jnp.ndarray                 # (3,) angles the identifier sees
 
@@ -171,26 +176,26 @@ def _plant_step(cfg: EngineConfig, draw: Draw, xp, delta, t):
 
 def _measure(cfg: EngineConfig, draw: Draw, xp, k):
     y = _angles(cfg, xp)
-    mask = jnp.array([float(c in cfg.channels) for c in ("alpha", "beta", "phi")])
+    mask = jnp.array([float(c in cfg.channels) for c in layout.CHANNELS])
     y_id = y + mask * noise.sample(draw.key, k, draw.sigma)
     return (y_id if cfg.noise_to_ctrl else y), y_id
 
 
 def _idx(cfg):
-    return jnp.array([CHANNEL_INDEX[c] for c in cfg.channels])
+    return jnp.array([layout.OUTPUT_INDEX[c] for c in cfg.channels])
 
 
 def _cross(cfg):
-    return jnp.array([[CHANNEL_INDEX[o] for o in charmodel.CROSS_CHANNELS[c]]
+    return jnp.array([[layout.OUTPUT_INDEX[o] for o in layout.CROSS_CHANNELS[c]]
                       for c in cfg.channels])
 
 
 def _surface(cfg):
-    return jnp.array([charmodel.INPUT_INDEX[c] for c in cfg.channels])
+    return jnp.array([layout.INPUT_INDEX[c] for c in cfg.channels])
 
 
 def _sign(cfg):
-    return jnp.array([charmodel.INPUT_SIGN[c] for c in cfg.channels])
+    return jnp.array([layout.INPUT_SIGN[c] for c in cfg.channels])
 
 
 # --------------------------------------------------------------------------- init
@@ -206,7 +211,7 @@ def init(cfg: EngineConfig, ctl: Controls, draw: Draw) -> Carry:
     idx = _idx(cfg)
     N = cfg.id_config.window
     win = jax.vmap(lambda y0: gray_id.window_init(N, y0))(y_id[idx])
-    ch = Channels(
+    ch = ControllerState(
         window=win, e=jnp.zeros(C), y_prev=y_meas[idx], theta=ctl.prior.mean,
         K=jnp.zeros((C, 3)), certified_once=jnp.zeros(C, bool),
         cache=Cached(theta=ctl.prior.mean, Q=jnp.broadcast_to(jnp.eye(3), (C, 3, 3)),
@@ -214,19 +219,19 @@ def init(cfg: EngineConfig, ctl: Controls, draw: Draw) -> Carry:
         warm=jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (C,) + v.shape),
                                     _warm_init(cfg, ctl)),
         track=(jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (C,) + v.shape),
-                                      lmi_track.init(_dummy_problem(cfg, ctl), cfg.track))
+                                      lmi.track_init(_dummy_problem(cfg, ctl), cfg.track))
                if cfg.resolve == "tracking" else None))
-    acc = Acc(err_after=jnp.zeros(3), max_abs_angle=jnp.abs(_angles(cfg, xp)),
+    acc = RunningMetrics(err_after=jnp.zeros(3), max_abs_angle=jnp.abs(_angles(cfg, xp)),
               max_abs_delta=jnp.zeros(3), max_abs_rate=jnp.zeros(3),
               saturated=jnp.zeros((), jnp.int32), fallback=jnp.zeros(C, jnp.int32),
               uncertified=jnp.zeros(C, jnp.int32), resolves=jnp.zeros(C, jnp.int32),
               budget_hits=jnp.zeros(C, jnp.int32), uncertified_applied=jnp.zeros(C, jnp.int32),
               finite=jnp.asarray(True), diverged=jnp.asarray(False))
-    return Carry(plant=xp, ch=ch, acc=acc, y_meas=y_meas, y_id=y_id)
+    return Carry(plant=xp, controller=ch, metrics=acc, y_meas=y_meas, y_id=y_id)
 
 
 # --------------------------------------------------------------------------- one step
-class _Pre(NamedTuple):
+class _BeforeLMI(NamedTuple):
     """Per-draw, per-channel quantities computed before the LMI solve."""
 
     theta: jnp.ndarray     # (C, 6)
@@ -240,11 +245,11 @@ class _Pre(NamedTuple):
     skip_bound: jnp.ndarray  # (C,) bool: umax ≤ 0, nothing to solve
 
 
-def _pre(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, k) -> _Pre:
+def _identify_and_compensate(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, k) -> _BeforeLMI:
     idx, cross = _idx(cfg), _cross(cfg)
     y = c.y_meas[idx]
     ycmd = draw.command[idx]
-    ch = c.ch
+    ch = c.controller
     if cfg.identify:
         est = jax.vmap(lambda w, p: gray_id.identify_window(w, p, cfg.id_config))(
             ch.window, ctl.prior)
@@ -271,29 +276,29 @@ def _pre(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, k) -> _Pre:
         th, th0 = theta[:, :3], cc.theta[:, :3]
         rel = jnp.max(jnp.abs(th - th0) / jnp.maximum(jnp.abs(th0), 1e-12), axis=-1)
         feasible = jax.vmap(
-            lambda A_, B_, x_, u_, y_, Q_, Y_, a_, X_: lmi_jax.still_feasible(
+            lambda A_, B_, x_, u_, y_, Q_, Y_, a_, X_: lmi.still_feasible(
                 _problem(cfg, ctl, A_, B_, x_, u_, y_), Q_, Y_, a_, X_, cfg.solver))(
             A, B, x, umax, ymax, cc.Q, cc.Y, cc.a, cc.X0)
         need = ~(ch.certified_once & (rel <= cfg.theta_tol) & feasible) & ~skip_bound
-    return _Pre(theta, uc, umax, x, A, B, ymax, need, skip_bound)
+    return _BeforeLMI(theta, uc, umax, x, A, B, ymax, need, skip_bound)
 
 
-class _Sol(NamedTuple):
+class _LMISolution(NamedTuple):
     K: jnp.ndarray          # (3,)
     Q: jnp.ndarray          # (3, 3)
     Y: jnp.ndarray          # (1, 3)
     a: jnp.ndarray          # ()
     X0: jnp.ndarray         # (1, 1)
     certified: jnp.ndarray  # () bool
-    warm: lmi_jax.WarmStart
-    track: lmi_track.TrackState | None = None
+    warm: lmi.WarmStart
+    track: lmi.TrackState | None = None
     resolved: jnp.ndarray | None = None   # () bool: a solve to convergence ran (tracking)
     budget_hit: jnp.ndarray | None = None  # () bool: that solve did not converge in budget
 
 
 def _problem(cfg: EngineConfig, ctl: Controls, A, B, x, umax, ymax):
     """The LMI problem of one channel at one step (one polytope vertex: θ̂'s model)."""
-    return problem_from_arrays(
+    return lmi.problem_from_arrays(
         A[None], B[None], x, ctl.Wx, ctl.Wu,
         Bd=tracking.BD if cfg.disturbance else None,
         gamma=ctl.gamma if cfg.disturbance else None,
@@ -311,18 +316,18 @@ def _dummy_problem(cfg: EngineConfig, ctl: Controls):
 
 
 def _warm_init(cfg: EngineConfig, ctl: Controls):
-    return lmi_jax.warm_init(_dummy_problem(cfg, ctl))
+    return lmi.jax_warm_init(_dummy_problem(cfg, ctl))
 
 
-def _solve_one(cfg: EngineConfig, ctl: Controls, A, B, x, umax, ymax, warm) -> _Sol:
+def _solve_one(cfg: EngineConfig, ctl: Controls, A, B, x, umax, ymax, warm) -> _LMISolution:
     """One channel's LMI solve at one step (one instance: vmap it)."""
-    res, w_next = lmi_jax.solve(_problem(cfg, ctl, A, B, x, umax, ymax), warm, cfg.solver)
-    return _Sol(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
-                certified=res.status == lmi_jax.CERTIFIED_CODE, warm=w_next,
+    res, w_next = lmi.jax_solve(_problem(cfg, ctl, A, B, x, umax, ymax), warm, cfg.solver)
+    return _LMISolution(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
+                certified=res.status == lmi.CERTIFIED_CODE, warm=w_next,
                 budget_hit=~res.converged)
 
 
-def _solve_batch(cfg: EngineConfig, ctl: Controls, pre: _Pre, warm):
+def _solve_batch(cfg: EngineConfig, ctl: Controls, pre: _BeforeLMI, warm):
     """The LMI solve of every (draw, channel) of the batch: leading axes (D, C)."""
     one = lambda *a: _solve_one(cfg, ctl, *a)  # noqa: E731
     return jax.vmap(jax.vmap(one))(pre.A, pre.B, pre.x, pre.umax, pre.ymax, warm)
@@ -334,7 +339,7 @@ def _capacity(cfg: EngineConfig, total: int) -> int:
     return max(1, min(total, -(-total // 16)))  # a sixteenth of the batch, rounded up
 
 
-def _track_batch(cfg: EngineConfig, ctl: Controls, pre: _Pre, ch: Channels):
+def _track_batch(cfg: EngineConfig, ctl: Controls, pre: _BeforeLMI, ch: ControllerState):
     """``tracking``: the carried iterate of every (draw, channel) takes
     ``cfg.track.iterations`` Newton steps on this step's data (``lmi._jax_track``).
     Where the result is not certified for this step's LMIs, its last Newton step was
@@ -344,24 +349,24 @@ def _track_batch(cfg: EngineConfig, ctl: Controls, pre: _Pre, ch: Channels):
     as under ``cached``, so the cost follows the number of such pairs) and the iterate
     restarts from that solve. Those re-solves are counted (``resolves``)."""
     def one(A, B, x, umax, ymax, state):
-        res, nxt = lmi_track.step(_problem(cfg, ctl, A, B, x, umax, ymax), state, cfg.track)
-        return _Sol(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
+        res, nxt = lmi.track_step(_problem(cfg, ctl, A, B, x, umax, ymax), state, cfg.track)
+        return _LMISolution(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
                     certified=res.certified & res.on_path, warm=None, track=nxt,
                     resolved=jnp.asarray(False), budget_hit=jnp.asarray(False))
 
     def restart(A, B, x, umax, ymax, warm):  # a converged solve, and the iterate it gives
         sol = _solve_one(cfg, ctl, A, B, x, umax, ymax, warm)
-        st = lmi_track.from_warm(_problem(cfg, ctl, A, B, x, umax, ymax), sol.warm, cfg.track)
+        st = lmi.track_from_warm(_problem(cfg, ctl, A, B, x, umax, ymax), sol.warm, cfg.track)
         return sol._replace(track=st._replace(valid=st.valid & sol.certified))
 
     tr = jax.vmap(jax.vmap(one))(pre.A, pre.B, pre.x, pre.umax, pre.ymax, ch.track)
     need_full = pre.need & ~(ch.track.valid & tr.certified)
     t = ch.track  # warm start of a re-solve: the carried iterate, else the last solve's
-    from_track = lmi_jax.WarmStart(Q=t.Q, Y=t.Y, a=t.a, X0=t.X0, Z=t.Z, s=t.s, valid=t.valid)
+    from_track = lmi.WarmStart(Q=t.Q, Y=t.Y, a=t.a, X0=t.X0, Z=t.Z, s=t.s, valid=t.valid)
     warm = jax.vmap(_where_channel)(t.valid, from_track, ch.warm)
     full = _solve_needed(cfg, ctl, pre._replace(need=need_full), warm, restart)
     pick = lambda a, b: jax.vmap(_where_channel)(need_full, a, b)  # noqa: E731
-    return _Sol(K=pick(full.K, tr.K), Q=pick(full.Q, tr.Q), Y=pick(full.Y, tr.Y),
+    return _LMISolution(K=pick(full.K, tr.K), Q=pick(full.Q, tr.Q), Y=pick(full.Y, tr.Y),
                 a=pick(full.a, tr.a), X0=pick(full.X0, tr.X0),
                 certified=pick(full.certified, tr.certified),
                 warm=jax.vmap(_where_channel)(need_full, full.warm, ch.warm),
@@ -369,14 +374,14 @@ def _track_batch(cfg: EngineConfig, ctl: Controls, pre: _Pre, ch: Channels):
                 budget_hit=need_full & full.budget_hit)
 
 
-def _solve_needed(cfg: EngineConfig, ctl: Controls, pre: _Pre, warm, one=None):
+def _solve_needed(cfg: EngineConfig, ctl: Controls, pre: _BeforeLMI, warm, one=None):
     """The solves of the (draw, channel) pairs with ``pre.need`` only (``cached``).
 
     The pairs are flattened, the needed ones moved to the front (a stable argsort), and
     solved ``cap`` at a time in a ``lax.while_loop`` running ``⌈count/cap⌉`` slices;
     results are scattered back (out-of-range indices dropped). Pairs not solved get
-    zeros with ``certified = False`` (``_post`` ignores them: ``solved`` is False).
-    ``one(A, B, x, umax, ymax, warm) -> _Sol``: the solve of one pair (default
+    zeros with ``certified = False`` (``_apply_and_advance`` ignores them: ``solved`` is False).
+    ``one(A, B, x, umax, ymax, warm) -> _LMISolution``: the solve of one pair (default
     :func:`_solve_one`).
     """
     D, C = pre.need.shape
@@ -417,10 +422,10 @@ def _where_channel(mask, new, old):
         lambda n, o: jnp.where(mask.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old)
 
 
-def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol, k):
+def _apply_and_advance(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _BeforeLMI, sol, k):
     """Apply the (possibly kept) gains, step the plant, update windows and metrics."""
     idx, cross = _idx(cfg), _cross(cfg)
-    ch, acc = c.ch, c.acc
+    ch, acc = c.controller, c.metrics
     t = k * cfg.dt
     solved = pre.need
     cert = solved & sol.certified
@@ -442,7 +447,7 @@ def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol
     uncert = (solved & ~sol.certified) | pre.skip_bound
     cache_hit = ~solved & ~pre.skip_bound & ch.certified_once
     fallback = ~cert & ~cache_hit
-    ch_n = Channels(
+    ch_n = ControllerState(
         window=window, e=tracking.integrate_error(ch.e, y, ycmd, cfg.dt), y_prev=y,
         theta=pre.theta, K=K, certified_once=ch.certified_once | cert,
         cache=_where_channel(cert, Cached(pre.theta, sol.Q, sol.Y, sol.a, sol.X0), ch.cache),
@@ -452,7 +457,7 @@ def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol
     ang, rate = _angles(cfg, c.plant), _rates(cfg, c.plant)
     after = k >= cfg.settle_step
     err = jnp.abs(ang - draw.command)
-    acc_n = Acc(
+    acc_n = RunningMetrics(
         err_after=jnp.where(after, jnp.maximum(acc.err_after, err), acc.err_after),
         max_abs_angle=jnp.maximum(acc.max_abs_angle, jnp.abs(ang)),
         max_abs_delta=jnp.maximum(acc.max_abs_delta, jnp.abs(delta_cmd)),
@@ -480,21 +485,21 @@ def _post(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _Pre, sol
 
 def step(cfg: EngineConfig, ctl: Controls, draws: Draw, carry: Carry, k):
     """One control period for a batch of draws (leading axis on draws and carry)."""
-    pre = jax.vmap(lambda d, c: _pre(cfg, ctl, d, c, k))(draws, carry)
+    pre = jax.vmap(lambda d, c: _identify_and_compensate(cfg, ctl, d, c, k))(draws, carry)
 
     if cfg.resolve == "cached":
-        sol = _solve_needed(cfg, ctl, pre, carry.ch.warm)
+        sol = _solve_needed(cfg, ctl, pre, carry.controller.warm)
     elif cfg.resolve == "tracking":
-        sol = _track_batch(cfg, ctl, pre, carry.ch)
+        sol = _track_batch(cfg, ctl, pre, carry.controller)
     else:
-        sol = _solve_batch(cfg, ctl, pre, carry.ch.warm)
-    return jax.vmap(lambda d, c, p, s: _post(cfg, ctl, d, c, p, s, k))(draws, carry, pre, sol)
+        sol = _solve_batch(cfg, ctl, pre, carry.controller.warm)
+    return jax.vmap(lambda d, c, p, s: _apply_and_advance(cfg, ctl, d, c, p, s, k))(draws, carry, pre, sol)
 
 
 class Outcome(NamedTuple):
     """Per-draw results of a batch run (leading axis: draws)."""
 
-    acc: Acc
+    metrics: RunningMetrics
     theta: jnp.ndarray        # (D, C, 6) final identified parameters
     truth: jnp.ndarray        # (D, C, 3) true (f1, f2, g) at the final state
     status: jnp.ndarray       # (D,) DRAW_* code
@@ -516,13 +521,13 @@ def run(cfg: EngineConfig, ctl: Controls, draws: Draw) -> Outcome:
         return step(cfg, ctl, draws, c, k)
 
     carry, rec = jax.lax.scan(body, carry, jnp.arange(cfg.n_steps))
-    acc = carry.acc
+    acc = carry.metrics
     truth = jax.vmap(lambda d, xp: _truth(cfg, d, xp))(draws, carry.plant)
     status = jnp.where(~acc.finite, DRAW_NONFINITE,
                        jnp.where(acc.diverged, DRAW_DIVERGED,
-                                 jnp.where(jnp.any(~carry.ch.certified_once, axis=-1),
+                                 jnp.where(jnp.any(~carry.controller.certified_once, axis=-1),
                                            DRAW_NEVER_CERTIFIED, DRAW_OK)))
-    return Outcome(acc=acc, theta=carry.ch.theta, truth=truth, status=status,
+    return Outcome(metrics=acc, theta=carry.controller.theta, truth=truth, status=status,
                    trajectory=rec)
 
 

@@ -23,58 +23,13 @@ import jax
 import numpy as np
 import pandas as pd
 
-from ..models import charmodel, gray_id, noise, plant
-from .controller import ChannelController, ChannelSettings
-from ..models.params import AeroCoeffs, Inertia, PlantParams
-from ..study import Study
+from ..models import charmodel, noise, plant
+from ..models.channels import CHANNELS, CROSS_CHANNELS, INPUT_INDEX, INPUT_SIGN, OUTPUT_INDEX
 from ..models.units import DEG, RAD
-
-_CROSS = {"alpha": ("beta", "phi"), "beta": ("alpha", "phi"), "phi": ("alpha", "beta")}
-_SURFACE = {"alpha": "de", "beta": "dr", "phi": "da"}
-_RATE = {"alpha": "wy", "beta": "wz", "phi": "wx"}
-
-
-def plant_params(study: Study) -> PlantParams:
-    """The study's plant as a PlantParams PyTree."""
-    d = study.disturbance
-    return PlantParams(
-        aero=AeroCoeffs(**vars(study.aero)),
-        inertia=Inertia(**vars(study.inertia)),
-        moment_amp=np.array([d.roll_rad_s2, d.pitch_rad_s2, d.yaw_rad_s2]),
-        moment_freq=d.frequency_rad_s,
-        flight_path_angle=0.0,
-    )
-
-
-def channel_prior(study: Study, ch: str) -> gray_id.Prior:
-    """A-priori θ = [f1, f2, g, m1, m2, Δ] of a channel: mean, scale and box."""
-    p = getattr(study.model, ch)
-    lo = np.array([p.f1_range[0], p.f2_range[0], p.g_range[0],
-                   -p.coupling_max, -p.coupling_max, -p.delta_max_deg * DEG])
-    hi = np.array([p.f1_range[1], p.f2_range[1], p.g_range[1],
-                   p.coupling_max, p.coupling_max, p.delta_max_deg * DEG])
-    mean = np.array([p.f1, p.f2, p.g, 0.0, 0.0, 0.0])
-    return gray_id.Prior(mean=mean, scale=0.5 * (hi - lo), lo=lo, hi=hi)
-
-
-def channel_settings(study: Study, ch: str) -> ChannelSettings:
-    """Radian-unit controller settings of one channel."""
-    m, ident, p = study.mpc, study.identifier, getattr(study.model, ch)
-    free = {"all": (True,) * 6, "disturbance": (False,) * 3 + (True,) * 3,
-            "none": (False,) * 6}[ident.estimate]
-    cfg = gray_id.IdentifierConfig(window=ident.window, method=ident.method,
-                                   ridge=ident.ridge, free=free, project=ident.project)
-    return ChannelSettings(
-        name=ch, dt=study.sim.dt_s, y_cmd=getattr(study.command, f"{ch}_deg") * DEG,
-        prior=channel_prior(study, ch), id_config=cfg, identify=ident.estimate != "none",
-        Wx=np.diag(m.q_weights), Wu=np.array([[m.r_weight]]),
-        gamma=m.gamma if m.disturbance else None,
-        dmax=m.dmax_deg2 * DEG ** 2 if m.disturbance else None,
-        delta_max=m.delta_max_deg * DEG, input_bound=m.input_bound,
-        angle_max=p.angle_max_deg * DEG if m.output_bounds else None,
-        rate_max=p.rate_max_deg_s * DEG if m.output_bounds else None,
-        compensate=m.compensate, trim=m.trim,
-    )
+from ..study import Study
+from . import trajectory
+from .controller import ChannelController
+from .settings import channel_settings, plant_params
 
 
 @dataclass(frozen=True)
@@ -133,7 +88,7 @@ class _NonlinearPlant:
 
     def truth(self):
         tr = self._truth(self.params, self.x[0], dt=self.dt)
-        return {ch: tuple(float(v) for v in getattr(tr, ch)) for ch in charmodel.CHANNELS}
+        return {ch: tuple(float(v) for v in getattr(tr, ch)) for ch in CHANNELS}
 
 
 def simulate(study: Study, progress=None, noise_key=None) -> Run:
@@ -149,15 +104,13 @@ def simulate(study: Study, progress=None, noise_key=None) -> Run:
     dmax = study.mpc.delta_max_deg * DEG
     key = noise.run_key(study.noise.seed) if noise_key is None else noise_key
     sigma = np.sqrt(study.noise.variance_deg2) * DEG
-    idx = {"alpha": 0, "beta": 1, "phi": 2}
-    sign = charmodel.INPUT_SIGN
-    surf_idx = {"da": 0, "de": 1, "dr": 2}
+    idx = OUTPUT_INDEX
 
     # The controller's feedback sees y_meas; the identifier's window sees y_id. With
     # noise.target = "identifier" only the latter is noisy (docs/paper-reading.md).
     to_ctrl = study.noise.target == "measurement"
     # Only simulated channels are measured (the characteristic plant has no β, φ).
-    noisy = np.array([float(c in chans) for c in ("alpha", "beta", "phi")])
+    noisy = np.array([float(c in chans) for c in CHANNELS])
 
     def measure(k):
         """Angles measured at sample k: (what the feedback sees, what the identifier sees)."""
@@ -169,58 +122,50 @@ def simulate(study: Study, progress=None, noise_key=None) -> Run:
     y_meas, y_id = measure(0)
     ctrls = {ch: ChannelController(settings[ch], float(y_meas[idx[ch]]), float(y_id[idx[ch]]))
              for ch in chans}
-    rows = []
+    rec = {k: [] for k in ("angles", "meas", "rates", "delta_cmd", "delta")}
+    infos: dict = {ch: [] for ch in chans}
+    truths: dict = {ch: [] for ch in chans}
     for k in range(n):
         t = k * dt
         true_angles, rates, truth = pl.angles(), pl.rates(), pl.truth()
         delta_cmd = np.zeros(3)
-        infos = {}
         for ch in chans:
-            c1, c2 = (float(y_meas[idx[o]]) for o in _CROSS[ch])
+            c1, c2 = (float(y_meas[idx[o]]) for o in CROSS_CHANNELS[ch])
             info = ctrls[ch].step(float(y_meas[idx[ch]]), c1, c2)
-            infos[ch] = info
-            delta_cmd[surf_idx[_SURFACE[ch]]] = sign[ch] * info.u
+            infos[ch].append(info)
+            truths[ch].append(truth[ch])
+            delta_cmd[INPUT_INDEX[ch]] = INPUT_SIGN[ch] * info.u
         delta_applied = np.clip(delta_cmd, -dmax, dmax)
         pl.step(delta_applied, t)
         y_next, y_id_next = measure(k + 1)
         for ch in chans:
-            c1, c2 = (float(y_id[idx[o]]) for o in _CROSS[ch])
-            u_app = sign[ch] * float(delta_applied[surf_idx[_SURFACE[ch]]])
+            c1, c2 = (float(y_id[idx[o]]) for o in CROSS_CHANNELS[ch])
+            u_app = INPUT_SIGN[ch] * float(delta_applied[INPUT_INDEX[ch]])
             ctrls[ch].observe(float(y_id_next[idx[ch]]), u_app, c1, c2)
-        rows.append(_row(t, true_angles, y_meas, rates, delta_cmd, delta_applied, study,
-                         infos, truth))
+        for name, v in (("angles", true_angles), ("meas", y_meas), ("rates", rates),
+                        ("delta_cmd", delta_cmd), ("delta", delta_applied)):
+            rec[name].append(np.asarray(v, float))
         y_meas, y_id = y_next, y_id_next
         if progress is not None:
             progress(k + 1, n)
-    return Run(study=study, trajectory=pd.DataFrame(rows), truth=pl.truth(), settings=settings)
+    traj = trajectory.frame(
+        np.arange(n) * dt, rec["angles"], rec["rates"], rec["delta_cmd"], rec["delta"],
+        np.array([getattr(study.command, f"{c}_deg") for c in CHANNELS]) * DEG,
+        theta={ch: [i.theta for i in infos[ch]] for ch in chans}, truth=truths,
+        uc={ch: [i.uc for i in infos[ch]] for ch in chans}, measured=rec["meas"],
+        extra={ch: _controller_columns(infos[ch]) for ch in chans})
+    return Run(study=study, trajectory=traj, truth=pl.truth(), settings=settings)
 
 
-def _row(t, angles, meas, rates, dcmd, dapp, study, infos, truth):
-    r = {"t_s": t}
-    for i, nm in enumerate(("alpha", "beta", "phi")):
-        r[f"{nm}_deg"] = angles[i] * RAD
-        r[f"{nm}_meas_deg"] = meas[i] * RAD
-        r[f"{nm}_cmd_deg"] = getattr(study.command, f"{nm}_deg")
-    for i, nm in enumerate(("wx", "wy", "wz")):
-        r[f"{nm}_deg_s"] = rates[i] * RAD
-    for i, nm in enumerate(("da", "de", "dr")):
-        r[f"{nm}_cmd_deg"] = dcmd[i] * RAD
-        r[f"{nm}_deg"] = dapp[i] * RAD
-    for ch, info in infos.items():
-        for j, pn in enumerate(gray_id.PARAM_NAMES):
-            r[f"{ch}_{pn}_hat"] = float(info.theta[j])
-        for j, pn in enumerate(("f1", "f2", "g")):
-            r[f"{ch}_{pn}_true"] = truth[ch][j]
-        r[f"{ch}_id_status"] = info.id_status
-        r[f"{ch}_id_cond"] = info.id_cond
-        r[f"{ch}_uc_deg"] = info.uc * RAD
-        r[f"{ch}_umax_deg"] = info.umax * RAD
-        r[f"{ch}_delta1_deg"] = info.delta1 * RAD
-        r[f"{ch}_lmi_status"] = info.lmi_status
-        r[f"{ch}_lmi_a"] = info.lmi_a
-        r[f"{ch}_lmi_min_eig"] = info.lmi_min_eig
-        r[f"{ch}_fallback"] = info.fallback
-        r[f"{ch}_solve_ms"] = info.solve_s * 1e3
-        for j in range(3):
-            r[f"{ch}_K{j}"] = float(info.K[j])
-    return r
+def _controller_columns(infos) -> dict:
+    """The reference controller's own per-step columns of one channel."""
+    col = {"id_status": [i.id_status for i in infos], "id_cond": [i.id_cond for i in infos],
+           "umax_deg": [i.umax * RAD for i in infos],
+           "delta1_deg": [i.delta1 * RAD for i in infos],
+           "lmi_status": [i.lmi_status for i in infos], "lmi_a": [i.lmi_a for i in infos],
+           "lmi_min_eig": [i.lmi_min_eig for i in infos],
+           "fallback": [i.fallback for i in infos],
+           "solve_ms": [i.solve_s * 1e3 for i in infos]}
+    for j in range(3):
+        col[f"K{j}"] = [float(i.K[j]) for i in infos]
+    return col

@@ -1,35 +1,96 @@
-"""Study → engine inputs: the static :class:`~hmc_jax.loops.engine.EngineConfig`, the shared
-:class:`~hmc_jax.loops.engine.Controls` and one :class:`~hmc_jax.loops.engine.Draw` per study.
+"""Study → closed-loop inputs: the one translation both closed loops use.
 
-The values come from the same functions the single-run path uses
-(:func:`hmc_jax.loops.reference.channel_settings`, :func:`~hmc_jax.loops.reference.plant_params`), so
-a draw run by the engine and by :func:`hmc_jax.loops.reference.simulate` are the same problem.
+A study is written in the paper's units (degrees, degrees per second, seconds, in
+sections a reader can edit). The closed loops work in radians on PyTrees. This module
+is the only place that converts one into the other:
+
+- :func:`plant_params` — the plant's coefficients (:class:`~hmc_jax.models.params.PlantParams`);
+- :func:`channel_prior`, :func:`channel_settings` — one channel's controller in radians
+  (:class:`~hmc_jax.loops.controller.ChannelSettings`), used as such by the reference loop
+  (:mod:`hmc_jax.loops.reference`);
+- :func:`engine_setup` — the same values for the batched engine: the static
+  :class:`~hmc_jax.loops.engine.EngineConfig` (one compilation per value) and the
+  :class:`~hmc_jax.loops.engine.Controls` shared by every draw, built from
+  :func:`channel_settings`, so a draw run by either loop is the same problem.
+
+The per-draw inputs of the engine (plant, initial angles, commands, noise), vectorised
+over a campaign's draw table, are :func:`hmc_jax.campaign.draws.engine_draws`.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..models import charmodel, gray_id, noise
-from . import engine
-from ..lmi import _jax_api as lmi_jax
-from ..lmi._jax_ipm import IPMConfig
-from ..lmi._jax_track import TrackConfig
-from .reference import channel_settings, plant_params
-from ..study import Study
+from .. import lmi
+from ..models import gray_id
+from ..models.params import AeroCoeffs, Inertia, PlantParams
 from ..models.units import DEG
-
+from ..study import Study
+from . import engine
+from .controller import ChannelSettings
 
 #: Interior-point budget of a cold start (the first solve of each channel): cold solves
 #: of the paper's problem take 17-25 iterations (docs/lmi.md).
 COLD_ITERATIONS = 30
 
+#: θ entries the identifier estimates for each ``identifier.estimate``.
+_FREE = {"all": (True,) * 6, "disturbance": (False,) * 3 + (True,) * 3,
+         "none": (False,) * 6}
+
+
+def plant_params(study: Study) -> PlantParams:
+    """The study's plant as a PlantParams PyTree (coefficients as written, moments rad/s²)."""
+    d = study.disturbance
+    return PlantParams(
+        aero=AeroCoeffs(**vars(study.aero)),
+        inertia=Inertia(**vars(study.inertia)),
+        moment_amp=np.array([d.roll_rad_s2, d.pitch_rad_s2, d.yaw_rad_s2]),
+        moment_freq=d.frequency_rad_s,
+        flight_path_angle=0.0,
+    )
+
+
+def channel_prior(study: Study, ch: str) -> gray_id.Prior:
+    """A-priori θ = [f1, f2, g, m1, m2, Δ] of a channel: mean, scale (half the box) and box."""
+    p = getattr(study.model, ch)
+    lo = np.array([p.f1_range[0], p.f2_range[0], p.g_range[0],
+                   -p.coupling_max, -p.coupling_max, -p.delta_max_deg * DEG])
+    hi = np.array([p.f1_range[1], p.f2_range[1], p.g_range[1],
+                   p.coupling_max, p.coupling_max, p.delta_max_deg * DEG])
+    mean = np.array([p.f1, p.f2, p.g, 0.0, 0.0, 0.0])
+    return gray_id.Prior(mean=mean, scale=0.5 * (hi - lo), lo=lo, hi=hi)
+
+
+def channel_settings(study: Study, ch: str) -> ChannelSettings:
+    """Radian-unit controller settings of one channel."""
+    m, ident, p = study.mpc, study.identifier, getattr(study.model, ch)
+    cfg = gray_id.IdentifierConfig(window=ident.window, method=ident.method,
+                                   ridge=ident.ridge, free=_FREE[ident.estimate],
+                                   project=ident.project)
+    return ChannelSettings(
+        name=ch, dt=study.sim.dt_s, y_cmd=getattr(study.command, f"{ch}_deg") * DEG,
+        prior=channel_prior(study, ch), id_config=cfg, identify=ident.estimate != "none",
+        Wx=np.diag(m.q_weights), Wu=np.array([[m.r_weight]]),
+        gamma=m.gamma if m.disturbance else None,
+        dmax=m.dmax_deg2 * DEG ** 2 if m.disturbance else None,
+        delta_max=m.delta_max_deg * DEG, input_bound=m.input_bound,
+        angle_max=p.angle_max_deg * DEG if m.output_bounds else None,
+        rate_max=p.rate_max_deg_s * DEG if m.output_bounds else None,
+        compensate=m.compensate, trim=m.trim,
+    )
+
+
+class EngineSetup(NamedTuple):
+    """What the batched engine needs of a study besides the draws."""
+
+    config: engine.EngineConfig    # static: one compilation per value
+    controls: engine.Controls      # arrays shared by every draw
+
 
 def engine_config(study: Study, *, resolve: str | None = None, theta_tol: float | None = None,
-                  solver: lmi_jax.JaxConfig | None = None,
+                  solver: lmi.JaxConfig | None = None,
                   record: bool = False) -> engine.EngineConfig:
     """Static structure of ``study`` for the engine.
 
@@ -43,7 +104,7 @@ def engine_config(study: Study, *, resolve: str | None = None, theta_tol: float 
     s0 = channel_settings(study, study.channels[0])
     m = study.mpc
     if solver is None:
-        solver = lmi_jax.JaxConfig(ipm=IPMConfig(max_iter=study.lmi.iterations,
+        solver = lmi.JaxConfig(ipm=lmi.IPMConfig(max_iter=study.lmi.iterations,
                                                  cold_iter=COLD_ITERATIONS, unroll=True))
     return engine.EngineConfig(
         plant=study.sim.plant, channels=study.channels, n_steps=study.n_steps,
@@ -56,9 +117,9 @@ def engine_config(study: Study, *, resolve: str | None = None, theta_tol: float 
         resolve=study.lmi.resolve if resolve is None else resolve,
         theta_tol=study.lmi.theta_tol if theta_tol is None else theta_tol,
         solver=solver, record=record,
-        track=TrackConfig(iterations=study.lmi.iterations_per_step,
-                          gap_target=study.lmi.gap_target, margin=solver.ipm.margin,
-                          x_floor=solver.x_floor, unroll=solver.ipm.unroll))
+        track=lmi.TrackConfig(iterations=study.lmi.iterations_per_step,
+                              gap_target=study.lmi.gap_target, margin=solver.ipm.margin,
+                              x_floor=solver.x_floor, unroll=solver.ipm.unroll))
 
 
 def controls(study: Study) -> engine.Controls:
@@ -76,21 +137,11 @@ def controls(study: Study) -> engine.Controls:
         rate_max=jnp.asarray([s.rate_max if s.rate_max is not None else 1.0 for s in sets]))
 
 
-def draw(study: Study, key=None) -> engine.Draw:
-    """One draw's inputs from a (per-draw) study; ``key``: its noise key."""
-    i, c, cm = study.initial, study.command, study.charmodel
-    key = noise.run_key(study.noise.seed) if key is None else key
-    p = plant_params(study)
-    return engine.Draw(
-        params=jax.tree_util.tree_map(lambda v: jnp.asarray(v, float), p),
-        charmodel=charmodel.ChannelModel(jnp.asarray(cm.f1), jnp.asarray(cm.f2),
-                                         jnp.asarray(cm.g)),
-        angles0=jnp.asarray([i.alpha_deg, i.beta_deg, i.phi_deg]) * DEG,
-        command=jnp.asarray([c.alpha_deg, c.beta_deg, c.phi_deg]) * DEG,
-        sigma=jnp.asarray(np.sqrt(study.noise.variance_deg2) * DEG),
-        key=jnp.asarray(key))
+def engine_setup(study: Study, *, record: bool = False, **config) -> EngineSetup:
+    """The engine's configuration and shared controls of ``study`` in one call
+    (``config``: overrides of :func:`engine_config`, e.g. ``resolve=``)."""
+    return EngineSetup(engine_config(study, record=record, **config), controls(study))
 
 
-def stack(draws: Sequence[engine.Draw]) -> engine.Draw:
-    """Stack draws along a new leading axis (a batch)."""
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *draws)
+__all__ = ["COLD_ITERATIONS", "EngineSetup", "plant_params", "channel_prior",
+           "channel_settings", "engine_config", "controls", "engine_setup"]

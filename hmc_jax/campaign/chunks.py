@@ -1,0 +1,89 @@
+"""Running draws through the batched engine: a chunk of a campaign → its table rows, and
+one draw rerun alone with its per-step trajectory.
+
+A chunk's inputs are built column-wise from the draw table in one call
+(:func:`hmc_jax.campaign.draws.engine_draws`), padded to the chunk size so every chunk
+has the same shapes and nothing recompiles. A chunk whose program raises is recorded
+as data (every draw of it ``status = "error"``, the exception in ``error``), never
+stopping the campaign.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import numpy as np
+import pandas as pd
+
+from ..loops import engine, trajectory
+from ..loops.settings import EngineSetup, engine_setup
+from ..study import Study
+from . import draws, records
+
+
+def _host(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def _rows_of(table: pd.DataFrame, ids: Sequence[int]) -> pd.DataFrame:
+    """Rows of draws ``ids`` of the draw table, in that order (repeats allowed)."""
+    return table.set_index("draw").loc[list(ids)].reset_index()
+
+
+def run_chunk(study: Study, table: pd.DataFrame, ids: Sequence[int], size: int, seed: int,
+              setup: EngineSetup) -> pd.DataFrame:
+    """The table rows of draws ``ids`` (at most ``size``), run as one batch of ``size``."""
+    # Pad the last chunk to the chunk size with copies of its first draw, so every
+    # chunk has the same shape and nothing recompiles; padded rows are dropped.
+    padded = list(ids) + [ids[0]] * (size - len(ids))
+    try:
+        batch = draws.engine_draws(study, _rows_of(table, padded), seed)
+        out = _host(engine.run_jit(setup.config, setup.controls, batch))
+        rows = records.outcome_rows(out, study, np.asarray(padded))[: len(ids)]
+    except Exception as exc:  # noqa: BLE001 - one failing chunk is data, not a crash
+        rows = pd.DataFrame({"draw": list(ids), "status": records.ERROR, "passed": False,
+                             "error": f"{type(exc).__name__}: {exc}"})
+    rows.insert(1, "seed", seed)
+    # where the draw ran: a replay in a batch of the same size at the same position runs
+    # the same compiled arithmetic, bitwise (tests/test_engine.py); a batch of one agrees
+    # only to ~1e-5 rad (docs/engine.md)
+    rows["batch_size"] = size
+    rows["batch_index"] = np.arange(len(ids))
+    params = _rows_of(table, ids).drop(columns="draw")
+    return pd.concat([rows.iloc[:, :2], params, rows.iloc[:, 2:]], axis=1)
+
+
+def run_draw(study: Study, table: pd.DataFrame, i: int, seed: int, batch_size: int = 1,
+             batch_index: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Rerun draw ``i``: ``(its record row, its per-step trajectory)``.
+
+    The draw runs at ``batch_index`` of a batch of ``batch_size`` copies of itself: with
+    the size and position it had in its campaign chunk (the ``batch_size``,
+    ``batch_index`` columns) the engine runs the same compiled arithmetic on it, so
+    the row is reproduced exactly (an ``every_step`` draw's result does not depend on
+    its batch-mates, tests/test_engine.py). ``batch_size=1`` is faster and agrees to
+    about 1e-5 rad (docs/engine.md).
+    """
+    setup = engine_setup(study, record=True)
+    batch = draws.engine_draws(study, _rows_of(table, [i] * batch_size), seed)
+    out = _host(engine.run_jit(setup.config, setup.controls, batch))
+    j = batch_index
+    row = records.outcome_rows(_element(out, j), study, np.asarray([i]))
+    rec = {k: v[:, j] for k, v in out.trajectory.items()}
+    chans = study.channels
+    traj = trajectory.frame(
+        rec["t_s"], rec["angles"], rec["rates"], rec["delta_cmd"], rec["delta"],
+        np.asarray(batch.command[j]),
+        theta={ch: rec["theta"][:, c] for c, ch in enumerate(chans)},
+        truth={ch: rec["truth"][:, c] for c, ch in enumerate(chans)},
+        uc={ch: rec["uc"][:, c] for c, ch in enumerate(chans)},
+        extra={ch: {"certified": rec["certified"][:, c], "solved": rec["solved"][:, c]}
+               for c, ch in enumerate(chans)})
+    return row, traj
+
+
+def _element(out: engine.Outcome, j: int) -> engine.Outcome:
+    """Element ``j`` of a host-side batch outcome, as a batch of one (no trajectory)."""
+    sl = lambda t: jax.tree_util.tree_map(lambda v: v[j:j + 1], t)  # noqa: E731
+    return engine.Outcome(metrics=sl(out.metrics), theta=out.theta[j:j + 1], truth=out.truth[j:j + 1],
+                          status=out.status[j:j + 1], trajectory=None)
