@@ -86,14 +86,9 @@ def check_table(df: pd.DataFrame, n: int | None = None) -> None:
 
 
 def dispersed_columns(df: pd.DataFrame, study: Study) -> list[str]:
-    """The randomly drawn parameters of the campaign (``study.dispersions.random_names()``,
-    the sampler's column order), as columns of its table; AnalysisError if one is missing."""
-    names = list(study.dispersions.random_names())
-    missing = [c for c in names if c not in df.columns]
-    if missing:
-        raise AnalysisError(f"draws table: no column {missing[0]!r}, which the study "
-                            "disperses (a table of another study?)")
-    return names
+    """The randomly drawn parameters of the campaign that its table holds, by name
+    (``study.dispersions.random_names()``, the sampler's column order)."""
+    return [c for c in study.dispersions.random_names() if c in df.columns]
 
 
 # ----------------------------------------------------------------------------- intervals
