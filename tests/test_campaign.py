@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -118,3 +119,25 @@ def test_killed_campaign_resumes_without_loss_or_duplicates(campaign, tmp_path):
     assert list(df["draw"]) == list(range(6))
     cols = [c for c in full.columns]
     pd.testing.assert_frame_equal(df[cols], full[cols], check_exact=False, rtol=1e-12)
+
+
+def test_a_chunk_that_raises_is_recorded_as_data(monkeypatch):
+    """One failing chunk never stops a campaign: its draws get status "error", the
+    exception in the error column, passed False, and their dispersed values."""
+    from hmc_jax import study
+    from hmc_jax.campaign import chunks, draws, records
+    from hmc_jax.loops import engine
+    from hmc_jax.loops.settings import engine_setup
+    st = study.load(TINY)
+    table = draws.sample(st, range(6), seed=7, total=6)
+
+    def boom(*args, **kw):
+        raise FloatingPointError("planted failure")
+
+    monkeypatch.setattr(engine, "run_jit", boom)
+    rows = chunks.run_chunk(st, table, [4, 5], 2, 7, engine_setup(st))
+    assert rows["draw"].tolist() == [4, 5]
+    assert (rows["status"] == records.ERROR).all() and not rows["passed"].any()
+    assert rows["error"].tolist() == ["FloatingPointError: planted failure"] * 2
+    np.testing.assert_array_equal(rows["kye"], table["kye"].iloc[4:6])
+    assert records.ROW_STATUS.message(records.ERROR).startswith("the chunk holding")
