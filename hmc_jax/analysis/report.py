@@ -76,14 +76,15 @@ def fig_distributions(df, study) -> dict[str, Figure]:
                 note = f"bound {r.bound:g}"
                 for ax in (a1, a2):
                     ax.axvline(r.bound, color="r", ls="--", label=note)
+                a1.legend(fontsize=8, loc="best")
             else:
+                # above the panel, not in a legend box that would cover the bars
                 note = off_scale_note(r.bound, x)
-                a1.plot([], [], " ", label=note)  # a legend line without a mark
+                a1.set_title(note, fontsize=8, color="r")
             for ax in (a1, a2):
                 ax.set_xlim(lo, hi)
                 ax.set_xlabel(xlabel)
                 ax.locator_params(axis="x", nbins=5)  # long tick labels must not overlap
-            a1.legend(fontsize=8)
         a1.set_ylabel("draws")
         a2.set_ylabel("empirical CDF")
         fig.suptitle(f"{r.name}: {r.text}")
@@ -286,7 +287,8 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
             f"<p class='verdict'><b>{html.escape(verdict)}</b></p>",
             "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>"]
     for title, tab in sections:
-        body += [f"<h2>{html.escape(title)}</h2>", html_table(tab) if len(tab) else "<p>(none)</p>"]
+        body += [f"<h2>{html.escape(title)}</h2>",
+                 f"<div class='wide'>{html_table(tab)}</div>" if len(tab) else "<p>(none)</p>"]
     body.append("<h2>Figures</h2>")
     for name, f in figs.items():
         cap = html.escape(f.caption, quote=True)
@@ -295,7 +297,8 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     css = ("body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:"
            "collapse;font-size:12px}td,th{border:1px solid #ccc;padding:2px 6px}"
            ".verdict{font-size:15px}img{max-width:100%}figure{margin:1.5em 0}"
-           "figcaption{font-size:13px;color:#333;max-width:900px}")
+           "figcaption{font-size:13px;color:#333;max-width:900px}"
+           ".wide{overflow-x:auto}")  # a wide table scrolls instead of leaving the page
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(study.study.name)}"
             f" robustness report</title><style>{css}</style></head><body>{''.join(body)}"
             "</body></html>")
