@@ -245,7 +245,10 @@ class _BeforeLMI(NamedTuple):
     skip_bound: jnp.ndarray  # (C,) bool: umax ≤ 0, nothing to solve
 
 
-def _identify_and_compensate(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, k) -> _BeforeLMI:
+def _identify_and_compensate(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry,
+                             k) -> _BeforeLMI:
+    """Steps 1-2 of the Algorithm for one draw: identify θ̂ (once the window is full),
+    the feedforward uc, the tightened bound umax and the LMI data at x(k)."""
     idx, cross = _idx(cfg), _cross(cfg)
     y = c.y_meas[idx]
     ycmd = draw.command[idx]
@@ -284,6 +287,9 @@ def _identify_and_compensate(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Ca
 
 
 class _LMISolution(NamedTuple):
+    """One (draw, channel) pair's LMI step: the gain, the point it came from, whether it
+    is certified for this step's LMIs, and what the next step starts from."""
+
     K: jnp.ndarray          # (3,)
     Q: jnp.ndarray          # (3, 3)
     Y: jnp.ndarray          # (1, 3)
@@ -422,7 +428,8 @@ def _where_channel(mask, new, old):
         lambda n, o: jnp.where(mask.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, old)
 
 
-def _apply_and_advance(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry, pre: _BeforeLMI, sol, k):
+def _apply_and_advance(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Carry,
+                       pre: _BeforeLMI, sol, k):
     """Apply the (possibly kept) gains, step the plant, update windows and metrics."""
     idx, cross = _idx(cfg), _cross(cfg)
     ch, acc = c.controller, c.metrics
