@@ -232,3 +232,36 @@ def test_identification_labels_a_held_prior_as_its_mismatch():
     none = dataclasses.replace(st.identifier, estimate="none")
     tab = analysis.identification(df, dataclasses.replace(st, identifier=none))
     assert set(tab["what"]) == {"prior (held, not identified) − true"}
+
+
+def test_single_run_identification_figure_names_a_held_prior(tmp_path, monkeypatch):
+    """The identification figure of a run that holds f1, f2, g labels the curve as the
+    prior, not as an identified value (the same label as the report's tables)."""
+    import dataclasses
+    from hmc_jax.analysis import plots
+    st = load(TINY)
+    labels = []
+    real_plot = plots.plt.Axes.plot
+
+    def spy(ax, *args, **kw):
+        labels.append(kw.get("label"))
+        return real_plot(ax, *args, **kw)
+
+    monkeypatch.setattr(plots.plt.Axes, "plot", spy)
+    n = 20
+    traj = pd.DataFrame({"t_s": np.arange(n) * 0.01})
+    for c in ("alpha", "beta", "phi"):
+        traj[f"{c}_deg"] = traj[f"{c}_cmd_deg"] = 0.0
+    for s in ("da", "de", "dr"):
+        traj[f"{s}_deg"] = traj[f"{s}_cmd_deg"] = 0.0
+    for w in ("wx", "wy", "wz"):
+        traj[f"{w}_deg_s"] = 0.0
+    for ch in st.channels:
+        for p in ("f1", "f2", "g"):
+            traj[f"{ch}_{p}_hat"] = traj[f"{ch}_{p}_true"] = 1.0
+    plots.write_figures(traj, st, tmp_path)
+    assert "prior (held, not identified)" in labels and "identified" not in labels
+    labels.clear()
+    ident_all = dataclasses.replace(st.identifier, estimate="all")
+    plots.write_figures(traj, dataclasses.replace(st, identifier=ident_all), tmp_path)
+    assert "identified" in labels and "prior (held, not identified)" not in labels

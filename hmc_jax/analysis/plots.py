@@ -23,6 +23,7 @@ import pandas as pd  # noqa: E402
 
 from ..models.channels import MODEL_PARAMS  # noqa: E402
 from ..study import Study  # noqa: E402
+from .statistics import model_label  # noqa: E402
 from ..study.requirements import Requirement, requirements  # noqa: E402
 
 
@@ -153,12 +154,13 @@ def write_figures(traj: pd.DataFrame, study: Study, out: Path) -> list[str]:
         save(fig, "sideslip_roll.png")
 
     chans = study.channels
+    model = model_label(study)  # held at the prior: its mismatch, not an identification error
     fig, axs = plt.subplots(3, len(chans), figsize=(4 * len(chans), 7), squeeze=False,
                             sharex=True)
     for j, ch in enumerate(chans):
         for i, p in enumerate(MODEL_PARAMS):
             ax = axs[i, j]
-            ax.plot(t, traj[f"{ch}_{p}_hat"], lw=1, label="identified")
+            ax.plot(t, traj[f"{ch}_{p}_hat"], lw=1, label=model)
             ax.plot(t, traj[f"{ch}_{p}_true"], "k:", label="true")
             ax.set_ylabel(f"{ch} {p} [-]")
             if i == 0:

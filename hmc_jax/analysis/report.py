@@ -258,7 +258,7 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
              "A draw whose status is not ok (non-finite, diverged, never certified) fails every "
              "requirement."]
     estimate = study.identifier.estimate
-    if estimate == "all":
+    if study.identifier.identifies_model:
         ident_title = "Identification: final estimate against the true characteristic model"
     else:
         ident_title = ("Characteristic model: the prior (f1, f2, g held, not identified) "

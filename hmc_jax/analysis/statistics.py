@@ -210,8 +210,12 @@ def lmi_health(df: pd.DataFrame, study: Study) -> pd.DataFrame:
 def model_error_label(study: Study) -> str:
     """What ``{ch}_{p}_hat − {ch}_{p}_true`` of (f1, f2, g) is in this study's table: an
     identification error, or the prior's mismatch when the identifier holds them."""
-    return ("identified − true" if study.identifier.estimate == "all"
-            else "prior (held, not identified) − true")
+    return f"{model_label(study)} − true"
+
+
+def model_label(study: Study) -> str:
+    """The controller's (f1, f2, g): "identified", or "prior (held, not identified)"."""
+    return "identified" if study.identifier.identifies_model else "prior (held, not identified)"
 
 
 def identification(df: pd.DataFrame, study: Study) -> pd.DataFrame:

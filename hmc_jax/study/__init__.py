@@ -140,6 +140,12 @@ class IdentifierSection:
     ridge: float = spec(1e-6, lo=0.0, doc="Tikhonov weight toward the prior (dimensionless)")
     project: bool = spec(True, doc="clip the estimate onto the a-priori ranges")
 
+    @property
+    def identifies_model(self) -> bool:
+        """Whether f1, f2, g are identified (else held at the prior: a difference from the
+        true model is then the prior's mismatch, not an identification error)."""
+        return self.estimate == "all"
+
 
 @dataclass(frozen=True)
 class ChannelPrior:
