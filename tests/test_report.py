@@ -17,6 +17,10 @@ from hmc_jax.analysis.plots import axis_limits, off_scale_note
 from hmc_jax.cli import main
 
 TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
+# The first test to ask for the session's tiny campaign pays its compiles (the campaign
+# and the record-mode trajectories, 2-3 minutes each on a loaded 2-core machine) before
+# its own replay compile: measured over the default 600 s limit when run alone.
+pytestmark = pytest.mark.timeout(1800)
 
 
 def test_replay_reproduces_the_row(tiny_campaign, tmp_path, capsys):
