@@ -30,7 +30,8 @@ from .tables import html_table, markdown_table  # noqa: E402
 from ..files import write_json, write_text  # noqa: E402
 from ..study.requirements import requirements  # noqa: E402
 
-ENVELOPE = (50.0, 90.0, 99.73)
+#: Envelopes against time: the median and two central bands (%), with their shading.
+ENVELOPE = (50.0, ((90.0, 0.35), (99.73, 0.15)))
 
 
 class Figure(NamedTuple):
@@ -153,8 +154,8 @@ def fig_envelopes(trajs: list[pd.DataFrame], study) -> str | None:
     fig, axs = plt.subplots(len(sig), 1, figsize=(8, 2.0 * len(sig)), sharex=True)
     for ax, (col, label, reqs) in zip(np.atleast_1d(axs), sig):
         Y = np.stack([tr[col].to_numpy() for tr in trajs])
-        ax.plot(t, np.percentile(Y, 50, axis=0), "k", lw=1, label="median")
-        for p, a in ((90.0, 0.35), (99.73, 0.15)):
+        ax.plot(t, np.percentile(Y, ENVELOPE[0], axis=0), "k", lw=1, label="median")
+        for p, a in ENVELOPE[1]:
             lo, hi = np.percentile(Y, [(100 - p) / 2, 100 - (100 - p) / 2], axis=0)
             ax.fill_between(t, lo, hi, color="C0", alpha=a, label=f"central {p:g} %")
         notes = []
