@@ -13,15 +13,28 @@ from __future__ import annotations
 import numpy as np
 
 
-class Enumeration:
-    """Named integer codes 0, 1, …, with a message each. ``E.OK`` → 0 and so on."""
+class _Named:
+    """Members given as ``name=message`` keyword arguments, in order; ``_value(j)`` is the
+    code of member j, set as the attribute ``NAME``."""
 
     def __init__(self, title: str, **members: str):
         self.title = title
         self._names = tuple(members)
         self._messages = tuple(members.values())
-        for code, name in enumerate(self._names):
-            setattr(self, name.upper(), code)
+        for j, name in enumerate(self._names):
+            setattr(self, name.upper(), self._value(j))
+
+    @staticmethod
+    def _value(j: int) -> int:
+        raise NotImplementedError
+
+
+class Enumeration(_Named):
+    """Named integer codes 0, 1, …, with a message each. ``E.OK`` → 0 and so on."""
+
+    @staticmethod
+    def _value(j: int) -> int:
+        return j
 
     def __len__(self) -> int:
         return len(self._names)
@@ -59,16 +72,12 @@ class Enumeration:
         return list(zip(self._names, self._messages))
 
 
-class Flags:
+class Flags(_Named):
     """Named bit flags combined with ``|``; 0 means none is set. ``F.NAME`` → its bit."""
 
-    def __init__(self, title: str, **members: str):
-        self.title = title
-        self._names = tuple(members)
-        self._messages = tuple(members.values())
-        for j, name in enumerate(self._names):
-            setattr(self, name.upper(), 1 << j)
-
+    @staticmethod
+    def _value(j: int) -> int:
+        return 1 << j
     def names(self, value) -> tuple[str, ...]:
         """Names of the flags set in ``value`` (host side)."""
         v = int(value)

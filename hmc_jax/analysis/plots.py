@@ -115,32 +115,34 @@ def write_figures(traj: pd.DataFrame, study: Study, out: Path) -> list[str]:
     ax.legend(fontsize=8)
     save(fig, "alpha_tracking.png")
 
-    surfaces = [("de", "elevator δe")] + ([("da", "aileron δa"), ("dr", "rudder δr")]
-                                         if nonlinear else [])
-    fig, axs = plt.subplots(len(surfaces), 1, figsize=(7, 2.6 * len(surfaces) + 0.6),
-                            squeeze=False, sharex=True)
-    for ax, (s, label) in zip(axs[:, 0], surfaces):
+    def stacked(rows, unit, draw, title, name):
+        """One panel per (key, label) row, each with its requirement's ± bound lines."""
+        fig, axs = plt.subplots(len(rows), 1, figsize=(7, 2.6 * len(rows) + 0.6),
+                                squeeze=False, sharex=True)
+        for ax, (key, label) in zip(axs[:, 0], rows):
+            draw(ax, key, label)
+            ax.set_ylabel(f"{label} [{unit}]")
+            ax.legend(fontsize=8)
+        axs[-1, 0].set_xlabel("time t [s]")
+        axs[0, 0].set_title(title)
+        save(fig, name)
+
+    def surface(ax, s, label):
         ax.plot(t, traj[f"{s}_cmd_deg"], lw=1, label="commanded")
         ax.plot(t, traj[f"{s}_deg"], lw=1, ls="--", label="applied (saturated)")
         _limits(ax, reqs[f"input_{s}"])
-        ax.set_ylabel(f"{label} [deg]")
-        ax.legend(fontsize=8)
-    axs[-1, 0].set_xlabel("time t [s]")
-    axs[0, 0].set_title(_title("Control input", figs.control_input))
-    save(fig, "control_input.png")
 
-    rates = [("wy", "pitch rate ωy")] + ([("wx", "roll rate ωx"), ("wz", "yaw rate ωz")]
-                                        if nonlinear else [])
-    fig, axs = plt.subplots(len(rates), 1, figsize=(7, 2.6 * len(rates) + 0.6),
-                            squeeze=False, sharex=True)
-    for ax, (w, label) in zip(axs[:, 0], rates):
+    def rate(ax, w, label):
         ax.plot(t, traj[f"{w}_deg_s"], lw=1, label=label if nonlinear else "(α(k) − α(k−1))/T")
         _limits(ax, reqs[f"rate_{w}"])
-        ax.set_ylabel(f"{label} [deg/s]")
-        ax.legend(fontsize=8)
-    axs[-1, 0].set_xlabel("time t [s]")
-    axs[0, 0].set_title(_title("Angular rate", figs.angular_rate))
-    save(fig, "angular_rate.png")
+
+    surfaces = [("de", "elevator δe")] + ([("da", "aileron δa"), ("dr", "rudder δr")]
+                                         if nonlinear else [])
+    stacked(surfaces, "deg", surface, _title("Control input", figs.control_input),
+            "control_input.png")
+    rates = [("wy", "pitch rate ωy")] + ([("wx", "roll rate ωx"), ("wz", "yaw rate ωz")]
+                                        if nonlinear else [])
+    stacked(rates, "deg/s", rate, _title("Angular rate", figs.angular_rate), "angular_rate.png")
 
     if nonlinear:
         fig, axs = plt.subplots(2, 1, figsize=(7, 5.6), sharex=True)
