@@ -1,16 +1,23 @@
 """Command line: ``hmc-jax run | campaign | report | replay | compare | keys``.
 
-Exit codes: 0 success, 2 bad input (the message names the key and what is allowed;
-nothing is written), 1 anything else.
+Exit codes: 0 success; 2 bad input: a study key, an argument, an unusable ``--out``, a
+damaged or changed input file (one line naming it and what is allowed; nothing is
+written); 1 a failure while running (a full disk, a read error: one line naming the
+path; the folder stays resumable); 130 / 143 stopped by Ctrl-C / SIGTERM (one line
+saying how to resume, :mod:`hmc_jax.interrupt`). Never a traceback, unless
+``HMC_JAX_TRACEBACK=1`` asks for one with an unexpected error.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import traceback
 from pathlib import Path
 
-from .errors import HmcError
+from . import interrupt
+from .errors import CampaignError, HmcError
 
 
 class _Progress:
@@ -37,6 +44,15 @@ def _cmd_run(args) -> int:
     if len(studies) > 1 and len(set(names)) != len(names):
         raise HmcError(f"study.name values {names!r}: must differ when several studies "
                        "are run into one --out folder")
+    from .files import check_output_folder
+    check_output_folder(args.out, "--out")
+    outs = [Path(args.out) if len(studies) == 1 else Path(args.out) / st.study.name
+            for _, st in studies]
+    for o in outs:
+        check_output_folder(o, "--out")
+    interrupt.set_message(lambda signum: f"the study being run was not written ({outs} hold "
+                                         "only the studies reported finished above)",
+                          after_progress_bar=not args.quiet)
     from .runner import run_study
     for path, st in studies:
         out = Path(args.out) if len(studies) == 1 else Path(args.out) / st.study.name
@@ -50,13 +66,18 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_campaign(args) -> int:
+    from .campaign import folder
     from .campaign.run import run_campaign
-    traj = [int(t) for t in args.trajectories.split(",") if t.strip()] if args.trajectories else []
+    traj = _indices("--trajectories", args.trajectories)
     out = args.out
     if out is None:  # default: runs/<study name>/ (the study is validated here first)
         from .study import load
         out = Path("runs") / load(args.study).study.name
         print(f"{args.study} -> {out}", file=sys.stderr)
+    interrupt.set_message(
+        lambda signum: f"{folder.done_count(Path(out))} draws are stored in {str(out)!r}; "
+                       f"the same command resumes the campaign: {folder.command_line()}",
+        after_progress_bar=not args.quiet)
     path = run_campaign(args.study, out, draws=args.draws, chunk=args.chunk,
                         seed=args.seed, trajectories=traj, progress=not args.quiet)
     import pandas as pd
@@ -64,6 +85,16 @@ def _cmd_campaign(args) -> int:
     print(f"{path}: {len(df)} draws, {int(df['passed'].sum())} passed every requirement, "
           f"status counts {df['status'].value_counts().to_dict()}", file=sys.stderr)
     return 0
+
+
+def _indices(flag: str, text: str) -> list[int]:
+    """Comma-separated non-negative integers, or a CampaignError naming ``flag``."""
+    parts = [t.strip() for t in (text or "").split(",") if t.strip()]
+    try:
+        return [int(t) for t in parts]
+    except ValueError:
+        raise CampaignError(f"{flag} {text!r}: must be comma-separated draw indices "
+                            "(integers), e.g. 0,1,2") from None
 
 
 def _cmd_replay(args) -> int:
@@ -88,6 +119,8 @@ def _cmd_compare(args) -> int:
     from .analysis.compare import write_compare
     paths = write_compare(args.dir_a, args.dir_b, args.out)
     res = json.loads(paths["json"].read_text())
+    for w in res.get("warnings", []):
+        print(f"hmc-jax: warning: {w}", file=sys.stderr)
     for r in res["requirements"]:
         flag = "significant" if r["significant"] else "not significant"
         print(f"  {r['requirement']:16s} A {r['pass_rate_a']:.3f}  B {r['pass_rate_b']:.3f}  "
@@ -102,9 +135,17 @@ def _cmd_keys(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as the one line every other bad input gets (exit 2)."""
+
+    def error(self, message):
+        sys.stderr.write(f"hmc-jax: error: {self.prog}: {message} (see {self.prog} --help)\n")
+        sys.exit(2)
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="hmc-jax", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    ap = _Parser(prog="hmc-jax", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     r = sub.add_parser("run", help="run one or more study files")
     r.add_argument("studies", nargs="+", help="study TOML file(s)")
     r.add_argument("--out", required=True,
@@ -141,11 +182,29 @@ def main(argv=None) -> int:
     k = sub.add_parser("keys", help="list every study key with its default and meaning")
     k.set_defaults(fn=_cmd_keys)
     args = ap.parse_args(argv)
+    interrupt.set_message(lambda signum: "nothing half-written was left")
     try:
-        return args.fn(args)
+        with interrupt.handling():
+            return args.fn(args)
     except HmcError as exc:
-        print(f"hmc-jax: error: {exc}", file=sys.stderr)
+        print(f"hmc-jax: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a full disk, a read error, a folder removed underneath
+        where = " ".join(repr(str(f)) for f in (exc.filename, exc.filename2) if f)
+        print(f"hmc-jax: error: {where + ': ' if where else ''}{exc.strerror or exc} "
+              "(nothing half-written was left; a campaign folder stays resumable)",
+              file=sys.stderr)
+        return 1
+    except Exception as exc:  # noqa: BLE001 - a bug: one line, the traceback on request
+        if os.environ.get("HMC_JAX_TRACEBACK"):
+            traceback.print_exc()
+        print(f"hmc-jax: internal error: {type(exc).__name__}: {_one_line(exc)} (a bug; "
+              "HMC_JAX_TRACEBACK=1 prints the traceback)", file=sys.stderr)
+        return 1
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
 
 
 if __name__ == "__main__":

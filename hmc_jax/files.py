@@ -1,27 +1,71 @@
 """Atomic writes: a file or a folder appears whole under its name, or not at all.
 
 Each writer writes to a temporary name beside the target (same file system, so the
-final ``os.replace`` is atomic) and removes the temporary on any failure, so an
-interrupted or failing write never leaves a half-written output or a stray temporary.
-Every output of hmc_jax goes through here.
+final ``os.replace`` is atomic), flushes it to disk (``fsync`` of the file, then of the
+folder, so a power cut after the rename cannot leave an empty file under the final
+name) and removes the temporary on any failure. A temporary's name carries the
+writer's PID, ``.NAME.PID.tmp``, so one left by a killed process is recognised as
+stale (its PID is not running) and removed by :func:`remove_stale_temporaries`.
+
+While a rename is in progress a Ctrl-C or SIGTERM waits for it
+(:func:`hmc_jax.interrupt.critical`); a folder being filled is registered with
+:func:`hmc_jax.interrupt.discard_on_interrupt`, so an interrupted command leaves
+neither a half-written output nor its temporary. Every output of hmc_jax goes through here.
 """
 from __future__ import annotations
 
+import errno
 import json
+import math
 import os
+import re
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Callable
 
+from . import interrupt
+from .errors import HmcError
+
+_TMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # some file systems do not open folders; the rename is still atomic
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
 
 def write_atomic(path: str | Path, write: Callable[[Path], object]) -> Path:
-    """Call ``write(tmp)`` on a temporary sibling of ``path``, then rename it to ``path``."""
+    """Call ``write(tmp)`` on a temporary sibling of ``path``, fsync it, rename it to ``path``."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    if path.is_dir():
+        raise HmcError(f"{str(path)!r} is a folder; a file of that name cannot be written")
+    tmp = _tmp_name(path)
     try:
         write(tmp)
-        os.replace(tmp, path)
+        _fsync_file(tmp)
+        with interrupt.critical():
+            os.replace(tmp, path)
+        _fsync_dir(path.parent)
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -33,10 +77,35 @@ def write_text(path: str | Path, text: str) -> Path:
     return write_atomic(path, lambda p: p.write_text(text, encoding="utf-8"))
 
 
+def finite_json(obj):
+    """``obj`` with every non-finite float (NaN, ±inf) replaced by None, recursively.
+
+    Strict JSON has no NaN or Infinity; a metric that could not be measured is ``null``.
+    """
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    try:  # numpy scalars
+        import numpy as np
+        if isinstance(obj, np.floating):
+            return float(obj) if np.isfinite(obj) else None
+        if isinstance(obj, np.integer):
+            return int(obj)
+        if isinstance(obj, np.bool_):
+            return bool(obj)
+    except ImportError:  # pragma: no cover
+        pass
+    return obj
+
+
 def write_json(path: str | Path, obj, **kw) -> Path:
-    """``path`` holds ``obj`` as indented JSON (``default=str`` unless given)."""
+    """``path`` holds ``obj`` as indented, strict JSON (NaN/inf as null; ``default=str``)."""
     kw.setdefault("default", str)
-    return write_text(path, json.dumps(obj, indent=2, **kw) + "\n")
+    text = json.dumps(finite_json(obj), indent=2, allow_nan=False, **kw)
+    return write_text(path, text + "\n")
 
 
 def write_parquet(path: str | Path, df) -> Path:
@@ -47,24 +116,93 @@ def write_parquet(path: str | Path, df) -> Path:
 def replace_folder(out: str | Path, fill: Callable[[Path], object]):
     """Fill a temporary sibling folder with ``fill(tmp)``, then put it in place of ``out``.
 
-    An existing ``out`` is replaced only after ``fill`` succeeded; on failure ``out`` is
-    left as it was and the temporary folder removed. Returns what ``fill`` returned.
+    An existing ``out`` folder is replaced only after ``fill`` succeeded; on failure (or
+    Ctrl-C) ``out`` is left as it was and the temporary folder removed. ``out`` naming
+    an existing file is refused before anything is written: a user's file is never
+    replaced by a folder. Returns what ``fill`` returned.
     """
     out = Path(out)
+    check_output_folder(out, "--out")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = _tmp_name(out)
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    interrupt.discard_on_interrupt(tmp)
     try:
         result = fill(tmp)
-        old = None
-        if out.exists():
-            old = out.with_name(f".{out.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
-            out.rename(old)
-        tmp.rename(out)
-        if old is not None:
+        for f in tmp.rglob("*"):
+            if f.is_file():
+                _fsync_file(f)
+        old = out.with_name(f".{out.name}.old.{os.getpid()}.tmp")
+        # The two renames are one step for an interrupt: a Ctrl-C between them
+        # would leave neither the old nor the new folder under the name.
+        with interrupt.critical():
+            if out.exists():
+                out.rename(old)
+            tmp.rename(out)
+        _fsync_dir(out.parent)
+        if old.exists():
             shutil.rmtree(old)
-    except BaseException:
+    finally:
+        interrupt.keep(tmp)
         shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return result
+
+
+def check_output_folder(path: str | Path, what: str) -> Path:
+    """Refuse an output folder that cannot be one, before anything is computed.
+
+    ``path`` must be an existing folder or not exist; every existing ancestor must be a
+    folder, and the nearest one writable. The message names ``what`` (the argument).
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise HmcError(f"{what} {str(path)!r} is an existing file, not a folder; "
+                       "choose a folder name (the file is left as it is)")
+    anc = path
+    while not anc.exists():
+        if anc.parent == anc:
+            break
+        anc = anc.parent
+    if anc.exists() and not anc.is_dir():
+        raise HmcError(f"{what} {str(path)!r}: {str(anc)!r} is a file, so no folder can be "
+                       "created under it")
+    target = path if path.exists() else anc
+    if not os.access(target, os.W_OK | os.X_OK):
+        raise HmcError(f"{what} {str(path)!r}: {str(target)!r} is not writable")
+    return path
+
+
+def remove_stale_temporaries(folder: str | Path) -> list[Path]:
+    """Remove temporaries (``.NAME.PID.tmp``) in ``folder`` whose writer is not running."""
+    removed = []
+    folder = Path(folder)
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        m = _TMP.match(p.name)
+        if m is None or (int(m["pid"]) != os.getpid() and _alive(int(m["pid"]))):
+            continue
+        if int(m["pid"]) == os.getpid() and p in interrupt.discardable():
+            continue
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
+
+
+def is_temporary(name: str) -> bool:
+    """Whether ``name`` is one of this module's temporaries."""
+    return _TMP.match(name) is not None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    except OSError as exc:  # pragma: no cover
+        return exc.errno != errno.ESRCH
+    return True

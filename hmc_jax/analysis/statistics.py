@@ -26,7 +26,6 @@ Marino et al. 2008, J. Theor. Biol. 254:178).
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -36,7 +35,8 @@ from scipy import stats
 
 from ..errors import AnalysisError  # noqa: F401  (raised here; importable from here)
 from ..models.channels import MODEL_PARAMS
-from ..study import Study, load
+from ..campaign.folder import read_complete
+from ..study import Study
 from ..study.requirements import Requirement, requirements
 
 CONFIDENCE = 0.95
@@ -49,27 +49,15 @@ REQUIRED_COLUMNS = ("draw", "seed", "status", "passed", "alpha_err_deg", "max_ab
 
 # ----------------------------------------------------------------------------- loading
 def load_campaign(folder: str | Path) -> tuple[pd.DataFrame, Study, dict]:
-    """``(draws table, study, manifest)`` of a complete campaign folder, or AnalysisError."""
-    folder = Path(folder)
-    man_p, tab_p, st_p = folder / "manifest.json", folder / "draws.parquet", folder / "study.toml"
-    if not folder.is_dir():
-        raise AnalysisError(f"campaign folder {str(folder)!r}: not a directory")
-    if not man_p.exists() or not st_p.exists():
-        raise AnalysisError(f"campaign folder {str(folder)!r}: no manifest.json and study.toml, "
-                            "not a campaign folder (hmc-jax campaign writes them)")
-    manifest = json.loads(man_p.read_text())
-    n = manifest.get("identity", {}).get("draws")
-    if manifest.get("status") != "complete" or not tab_p.exists():
-        done = 0
-        for f in sorted((folder / "chunks").glob("draws-*.parquet")):
-            done += len(pd.read_parquet(f, columns=["draw"]))
-        raise AnalysisError(
-            f"campaign folder {str(folder)!r} is incomplete: {done} of {n} draws finished; "
-            "rerun the same hmc-jax campaign command to finish it (no report is built from "
-            "partial data)")
-    df = pd.read_parquet(tab_p)
-    check_table(df, n)
-    return df, load(st_p), manifest
+    """``(draws table, study, manifest)`` of a complete campaign folder, or AnalysisError.
+
+    Read through the folder protocol (:func:`hmc_jax.campaign.folder.read_complete`):
+    the stored study must still hash to the manifest's identity, and every file must
+    be readable; the table must then hold the manifest's draws, each once.
+    """
+    df, study, manifest = read_complete(folder, error=AnalysisError)
+    check_table(df, manifest["identity"].get("draws"))
+    return df, study, manifest
 
 
 def check_table(df: pd.DataFrame, n: int | None = None) -> None:
