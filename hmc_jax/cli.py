@@ -181,7 +181,10 @@ def main(argv=None) -> int:
     cp.set_defaults(fn=_cmd_compare)
     k = sub.add_parser("keys", help="list every study key with its default and meaning")
     k.set_defaults(fn=_cmd_keys)
-    args = ap.parse_args(argv)
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a bad argument (2, its line already printed)
+        return int(exc.code or 0)
     interrupt.set_message(lambda signum: "nothing half-written was left")
     try:
         with interrupt.handling():
