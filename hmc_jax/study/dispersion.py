@@ -61,6 +61,15 @@ class Dispersion:
                     else "an inverted or empty range")
             raise StudyError(f"{where}.hi = {self.hi!r}: {what}; must be greater than "
                              f"{where}.lo = {self.lo!r}")
+        if self.dist == "truncnormal":
+            # The sampler works on the standardized interval (lo − mean)/std, (hi − mean)/std:
+            # if that overflows, every draw would be inf or NaN.
+            z = [(b - self.mean) / self.std for b in (self.lo, self.hi)]
+            if not all(math.isfinite(v) for v in z):
+                raise StudyError(f"{where}.std = {self.std!r}: too small for the truncation "
+                                 f"interval [{self.lo!r}, {self.hi!r}] about mean = "
+                                 f"{self.mean!r} ((lo - mean)/std overflows); must be at "
+                                 f"least {max(abs(b - self.mean) for b in (self.lo, self.hi)) / 1e300:g}")
 
     @property
     def support(self) -> tuple[float, float]:
