@@ -12,6 +12,7 @@ Every key, its default and meaning: ``hmc-jax keys`` (or :func:`describe`).
 """
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,9 +27,17 @@ from ..models.params import PAPER_AERO_RANGES, WINGED_CONE_INERTIA
 _MID = {k: 0.5 * (lo + hi) for k, (lo, hi) in PAPER_AERO_RANGES.items()}
 
 
+#: study.name becomes a folder name (runs/<name>, one sub-folder per study of a run):
+#: one path component, portable, not hidden, not "." or "..".
+NAME_PATTERN = r"[A-Za-z0-9_][A-Za-z0-9_.+-]{0,63}"
+
+
 @dataclass(frozen=True)
 class StudyMeta:
-    name: str = spec("study", doc="short name, used for output folders")
+    name: str = spec("study", pattern=NAME_PATTERN,
+                     pattern_doc="a folder name: 1 to 64 letters, digits, '_', '.', '+' or "
+                                 "'-', not starting with '.', '+' or '-'",
+                     doc="short name, used for output folders")
     description: str = spec("", doc="free text")
 
 
@@ -43,12 +52,38 @@ class SimSection:
     settle_s: float = spec(5.0, lo=0.0, doc="tracking errors are measured after this time")
 
     def check(self, where):
-        if self.settle_s >= self.duration_s:
-            raise StudyError(f"{where}.settle_s = {self.settle_s!r}: must be smaller than "
-                             f"{where}.duration_s = {self.duration_s!r}")
         if self.duration_s / self.dt_s > 1e6:
             raise StudyError(f"{where}.duration_s = {self.duration_s!r}: more than 1e6 steps "
                              f"of dt_s = {self.dt_s!r} is not allowed")
+        if self.n_steps < 1:
+            raise StudyError(f"{where}.duration_s = {self.duration_s!r}: gives no control "
+                             f"step of dt_s = {self.dt_s!r}; must be at least dt_s")
+        if not self.measured(self.n_steps - 1):  # measured() grows with k: the last decides
+            raise StudyError(
+                f"{where}.settle_s = {self.settle_s!r}: no control step would be measured "
+                f"after settling (the last of the {self.n_steps} steps of dt_s = "
+                f"{self.dt_s!r} starts at t = {self.max_settle_s!r} s); must be at most "
+                f"{self.max_settle_s!r}")
+
+    @property
+    def n_steps(self) -> int:
+        """Control steps simulated: k = 0 … n_steps − 1, step k at t = k·dt_s."""
+        return int(round(self.duration_s / self.dt_s))
+
+    def measured(self, k: int) -> bool:
+        """Whether step k counts "after settling" for both loops: the engine measures
+        k >= ceil(settle_s/dt_s − 1e-9) (:func:`hmc_jax.loops.settings.engine_config`),
+        the reference metrics t_k >= settle_s with t_k = k·dt_s
+        (:mod:`hmc_jax.analysis.metrics`). They differ by rounding only; a study must
+        satisfy both, so that neither loop reports a tracking error over no step."""
+        engine = k >= math.ceil(self.settle_s / self.dt_s - 1e-9)
+        return engine and k * self.dt_s >= self.settle_s
+
+    @property
+    def max_settle_s(self) -> float:
+        """Largest settle_s that leaves a measured step: the start of the last step
+        (both definitions of :meth:`measured` then measure it; tests/test_cli_bad_input)."""
+        return (self.n_steps - 1) * self.dt_s
 
 
 @dataclass(frozen=True)
@@ -123,7 +158,7 @@ class DisturbanceSection:
 class NoiseSection:
     variance_deg2: float = spec(0.0, lo=0.0, doc="white measurement noise on the measured "
                                                  "angles, variance in deg^2")
-    seed: int = spec(0, lo=0, doc="noise seed")
+    seed: int = spec(0, lo=0, hi=2 ** 32 - 1, doc="noise seed")
     target: str = spec("measurement", choices=("measurement", "identifier"),
                        doc="'measurement': identifier and controller see the noisy angles; "
                            "'identifier': only the identification data are noisy")
@@ -290,7 +325,8 @@ class Study:
                     raise StudyError(
                         f"{label}.{ch}_deg = {val!r}: infeasible constraint set, must satisfy "
                         f"|{label}.{ch}_deg| < model.{ch}.angle_max_deg = {prior.angle_max_deg!r}")
-        if self.identifier.window * self.sim.dt_s >= self.sim.duration_s:
+        if (self.identifier.window >= self.n_steps
+                or self.identifier.window * self.sim.dt_s >= self.sim.duration_s):
             raise StudyError(f"identifier.window = {self.identifier.window!r}: the window "
                              f"({self.identifier.window * self.sim.dt_s:g} s) must be shorter "
                              f"than sim.duration_s = {self.sim.duration_s!r}")
@@ -302,7 +338,8 @@ class Study:
 
     @property
     def n_steps(self) -> int:
-        return int(round(self.sim.duration_s / self.sim.dt_s))
+        """Control steps simulated (:attr:`SimSection.n_steps`)."""
+        return self.sim.n_steps
 
 
 def from_dict(table: dict) -> Study:
@@ -311,15 +348,41 @@ def from_dict(table: dict) -> Study:
 
 
 def load(path: str | Path) -> Study:
-    """Read and validate a study TOML file. Raises StudyError naming the key."""
+    """Read and validate a study TOML file. Raises StudyError naming the path or the key.
+
+    The file must be UTF-8 text (TOML's encoding); a leading UTF-8 byte-order mark, which
+    some Windows editors write, is accepted and ignored.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise StudyError(f"study file {str(path)!r}: not found")
+    table = _parse(_read_text(path), path)
+    return from_dict(table)
+
+
+def _read_text(path: Path) -> str:
+    """The file's text, decoded as UTF-8 without a byte-order mark."""
+    name = repr(str(path))
+    if path.is_dir():
+        raise StudyError(f"study file {name}: is a directory, not a study file")
     try:
-        table = tomllib.loads(path.read_text())
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise StudyError(f"study file {name}: not found") from None
+    except OSError as exc:
+        raise StudyError(f"study file {name}: cannot be read ({exc.strerror or exc})") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise StudyError(f"study file {name}: not UTF-8 text (byte {exc.start} is "
+                         f"{data[exc.start:exc.start + 1]!r}: {exc.reason}); save it as "
+                         "UTF-8") from None
+
+
+def _parse(text: str, path: Path) -> dict:
+    """The TOML table of ``text``; a NUL or other control character is a TOML error."""
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise StudyError(f"study file {str(path)!r}: not valid TOML ({exc})") from None
-    return from_dict(table)
 
 
 def describe() -> str:
