@@ -54,16 +54,16 @@ class SimSection:
     def check(self, where):
         if self.duration_s / self.dt_s > 1e6:
             raise StudyError(f"{where}.duration_s = {self.duration_s!r}: more than 1e6 steps "
-                             f"of dt_s = {self.dt_s!r} is not allowed")
+                             f"of {where}.dt_s = {self.dt_s!r} is not allowed")
         if self.n_steps < 1:
             raise StudyError(f"{where}.duration_s = {self.duration_s!r}: gives no control "
-                             f"step of dt_s = {self.dt_s!r}; must be at least dt_s")
+                             f"step of {where}.dt_s = {self.dt_s!r}; must be at least dt_s")
         if not self.measured(self.n_steps - 1):  # measured() grows with k: the last decides
             raise StudyError(
                 f"{where}.settle_s = {self.settle_s!r}: no control step would be measured "
-                f"after settling (the last of the {self.n_steps} steps of dt_s = "
-                f"{self.dt_s!r} starts at t = {self.max_settle_s!r} s); must be at most "
-                f"{self.max_settle_s!r}")
+                f"after settling (the last of the {self.n_steps} steps of {where}.dt_s = "
+                f"{self.dt_s!r} in {where}.duration_s = {self.duration_s!r} starts at "
+                f"t = {self.max_settle_s!r} s); must be at most {self.max_settle_s!r}")
 
     @property
     def n_steps(self) -> int:
@@ -143,7 +143,8 @@ class InertiaSection:
     def check(self, where):
         if self.ixx * self.izz - self.ixz ** 2 <= 0:
             raise StudyError(f"{where}.ixz = {self.ixz!r}: the inertia matrix must be positive "
-                             "definite (ixx*izz > ixz^2)")
+                             f"definite: {where}.ixx*{where}.izz = {self.ixx * self.izz:g} "
+                             f"must exceed ixz^2 = {self.ixz ** 2:g}")
 
 
 @dataclass(frozen=True)
