@@ -6,12 +6,11 @@ never left half-written.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from . import __version__
 from .analysis import metrics, plots
-from .files import replace_folder, write_text
+from .files import replace_folder, write_json
 from .loops.reference import simulate
 from .study import Study
 
@@ -27,7 +26,7 @@ def run_study(study: Study, out: str | Path, progress=None) -> dict:
     def fill(tmp: Path):
         run.trajectory.to_parquet(tmp / "trajectory.parquet", index=False)
         m["figures"] = plots.write_figures(run.trajectory, study, tmp)
-        write_text(tmp / "metrics.json", json.dumps(m, indent=2, allow_nan=False) + "\n")
+        write_json(tmp / "metrics.json", m)  # strict JSON: an unmeasurable metric is null
 
     replace_folder(out, fill)
     return m

@@ -333,3 +333,22 @@ def test_strict_json_everywhere(tmp_path):
         raise ValueError(c)
     assert json.loads(p.read_text(), parse_constant=reject) == \
         {"a": None, "b": [None, 1.0], "c": {"d": None, "e": 3}}
+
+
+@pytest.mark.parametrize("damage", ["truncated", "zeroed"])
+def test_damaged_table_is_named_by_report_replay_compare(tiny_campaign, tmp_path, capsys,
+                                                         damage):
+    """Before: a pyarrow traceback (exit 1) from report, replay and compare."""
+    ref, _ = tiny_campaign
+    out = tmp_path / "c"
+    shutil.copytree(ref, out)
+    shutil.rmtree(out / "report", ignore_errors=True)
+    t = out / "draws.parquet"
+    t.write_bytes(t.read_bytes()[:200] if damage == "truncated" else b"\0" * t.stat().st_size)
+    for cmd in (["report", out], ["replay", out, "--draw", "0", "--alone"],
+                ["compare", ref, out]):
+        rc, err = _cli(capsys, *cmd)
+        assert rc == 2, (cmd, err)
+        _one_error_line(err)
+        assert "draws.parquet" in err and "not a readable Parquet table" in err
+    assert not (out / "report").exists() and not (out / "replay").exists()
