@@ -124,6 +124,7 @@ def replace_folder(out: str | Path, fill: Callable[[Path], object]):
     out = Path(out)
     check_output_folder(out, "--out")
     out.parent.mkdir(parents=True, exist_ok=True)
+    _recover(out)
     tmp = _tmp_name(out)
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -148,6 +149,23 @@ def replace_folder(out: str | Path, fill: Callable[[Path], object]):
         interrupt.keep(tmp)
         shutil.rmtree(tmp, ignore_errors=True)
     return result
+
+
+def _recover(out: Path) -> None:
+    """Clean up after a writer of ``out`` that was killed (SIGKILL, power cut).
+
+    Its temporaries (``.OUT.PID.tmp``, ``.OUT.old.PID.tmp`` with PID not running) are
+    removed; if it died between its two renames, ``out`` is missing and the previous
+    folder is put back first.
+    """
+    for p in sorted(out.parent.iterdir()):
+        m = _TMP.match(p.name)
+        if m is None or _alive(int(m["pid"])) or m["name"] not in (out.name, f"{out.name}.old"):
+            continue
+        if m["name"] == f"{out.name}.old" and not out.exists():
+            p.rename(out)
+        else:
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
 
 
 def check_output_folder(path: str | Path, what: str) -> Path:

@@ -352,3 +352,23 @@ def test_damaged_table_is_named_by_report_replay_compare(tiny_campaign, tmp_path
         _one_error_line(err)
         assert "draws.parquet" in err and "not a readable Parquet table" in err
     assert not (out / "report").exists() and not (out / "replay").exists()
+
+
+def test_replace_folder_recovers_from_a_killed_writer(tmp_path):
+    """A writer killed while filling leaves its temporary; killed between its two
+    renames, it leaves the previous folder under a temporary name: the next writer
+    removes the first and restores the second (PID 999999: not running)."""
+    from hmc_jax.files import replace_folder
+    out = tmp_path / "r"
+    (tmp_path / ".r.999999.tmp").mkdir()
+    (tmp_path / ".r.999999.tmp" / "half.png").write_bytes(b"\x89PNG")
+    (tmp_path / ".r.old.999999.tmp").mkdir()
+    (tmp_path / ".r.old.999999.tmp" / "metrics.json").write_text("{}")
+    (tmp_path / ".other.999999.tmp").write_text("not ours")
+
+    def fill(tmp):
+        assert (out / "metrics.json").read_text() == "{}"  # the previous folder is back
+        (tmp / "metrics.json").write_text('{"new": 1}')
+    replace_folder(out, fill)
+    assert (out / "metrics.json").read_text() == '{"new": 1}'
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.999999.tmp", "r"]
