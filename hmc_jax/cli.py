@@ -50,8 +50,9 @@ def _cmd_run(args) -> int:
             for _, st in studies]
     for o in outs:
         check_output_folder(o, "--out")
-    interrupt.set_message(lambda signum: f"the study being run was not written ({outs} hold "
-                                         "only the studies reported finished above)",
+    interrupt.set_message(lambda signum: "the study being run was not written (only the "
+                                         "studies reported finished above are in "
+                                         f"{str(args.out)!r})",
                           after_progress_bar=not args.quiet)
     from .runner import run_study
     for path, st in studies:

@@ -104,7 +104,8 @@ def finite_json(obj):
 def write_json(path: str | Path, obj, **kw) -> Path:
     """``path`` holds ``obj`` as indented, strict JSON (NaN/inf as null; ``default=str``)."""
     kw.setdefault("default", str)
-    text = json.dumps(finite_json(obj), indent=2, allow_nan=False, **kw)
+    kw["allow_nan"] = False
+    text = json.dumps(finite_json(obj), indent=2, **kw)
     return write_text(path, text + "\n")
 
 
