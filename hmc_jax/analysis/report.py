@@ -7,13 +7,19 @@ and, for the envelopes against time, the stored ``trajectories/``) through
 so it opens offline as one file; each has a caption in words, and its axes follow the data
 (a bound far from them is named as off scale, :func:`hmc_jax.analysis.plots.axis_limits`).
 An incomplete campaign is refused (exit 2) with how many draws are missing: a report is
-never built from partial data.
+never built from partial data. A campaign whose draws all failed, or of one draw, still
+gets its report, which says so.
+
+The output folder is written whole (:func:`hmc_jax.files.replace_folder`): the three files
+appear together or, on any failure (a full disk), not at all, and an earlier report
+folder is left as it was. ``summary.json`` is strict JSON (a missing value is ``null``).
 """
 from __future__ import annotations
 
 import base64
 import html
 import io
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -26,12 +32,16 @@ import pandas as pd  # noqa: E402
 
 from . import statistics as analysis  # noqa: E402
 from .plots import axis_limits, off_scale_note  # noqa: E402
-from .tables import html_table, markdown_table  # noqa: E402
-from ..files import write_json, write_text  # noqa: E402
+from .tables import (check_metric_columns, check_out, html_table, json_ready,  # noqa: E402
+                     markdown_table)
+from ..errors import AnalysisError  # noqa: E402
+from ..files import replace_folder, write_json, write_text  # noqa: E402
 from ..study.requirements import requirements  # noqa: E402
 
 #: Envelopes against time: the median and two central bands (%), with their shading.
 ENVELOPE = (50.0, ((90.0, 0.35), (99.73, 0.15)))
+#: the files of a report folder (an existing folder holding only these may be replaced)
+REPORT_FILES = ("report.html", "report.md", "summary.json")
 
 
 class Figure(NamedTuple):
@@ -153,19 +163,28 @@ def fig_envelopes(trajs: list[pd.DataFrame], study) -> str | None:
     t = trajs[0]["t_s"].to_numpy()
     fig, axs = plt.subplots(len(sig), 1, figsize=(8, 2.0 * len(sig)), sharex=True)
     for ax, (col, label, reqs) in zip(np.atleast_1d(axs), sig):
-        Y = np.stack([tr[col].to_numpy() for tr in trajs])
-        ax.plot(t, np.percentile(Y, ENVELOPE[0], axis=0), "k", lw=1, label="median")
-        for p, a in ENVELOPE[1]:
-            lo, hi = np.percentile(Y, [(100 - p) / 2, 100 - (100 - p) / 2], axis=0)
-            ax.fill_between(t, lo, hi, color="C0", alpha=a, label=f"central {p:g} %")
+        Y = np.stack([tr[col].to_numpy(float) for tr in trajs])
+        # a diverged draw's samples are NaN from its divergence on: the percentiles are
+        # of the finite samples at each time (none: a gap in the curve)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ax.plot(t, np.nanpercentile(Y, ENVELOPE[0], axis=0), "k", lw=1, label="median")
+            for p, a in ENVELOPE[1]:
+                lo, hi = np.nanpercentile(Y, [(100 - p) / 2, 100 - (100 - p) / 2], axis=0)
+                ax.fill_between(t, lo, hi, color="C0", alpha=a, label=f"central {p:g} %")
         notes = []
         for r in reqs:
             after = t >= study.sim.settle_s if r.after_settle else np.ones_like(t, bool)
-            centre = (np.median(np.stack([tr[r.reference].to_numpy() for tr in trajs]), axis=0)
-                      if r.reference else np.zeros_like(t))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                centre = (np.nanmedian(np.stack([tr[r.reference].to_numpy(float)
+                                                 for tr in trajs]), axis=0)
+                          if r.reference else np.zeros_like(t))
             band = (centre - r.bound)[after], (centre + r.bound)[after]
             lim = axis_limits(Y, np.concatenate(band), stretch=5.0)
-            if lim is None or not lim[2]:
+            if not np.isfinite(Y).any():
+                notes.append(f"{r.text}: no finite sample")
+            elif lim is None or not lim[2]:
                 notes.append(f"{r.text}: off scale")
             elif r.reference or r.after_settle:
                 ax.fill_between(t[after], *band, color="g", alpha=0.15)
@@ -182,12 +201,55 @@ def fig_envelopes(trajs: list[pd.DataFrame], study) -> str | None:
     return _png(fig)
 
 
+def load_trajectories(folder: Path, study, draws=None) -> tuple[list[pd.DataFrame], list[str]]:
+    """``(trajectories, names of the files left out)``: the stored
+    ``trajectories/draw-I.parquet`` of a campaign folder whose I is in ``draws`` (all if
+    None), each checked: a file that cannot be read (truncated, zeroed), lacks a column
+    the envelopes draw or has another time axis than the first is refused (AnalysisError
+    naming it). A file of a draw the table does not hold is left out, and named."""
+    need = ["t_s"] + list(dict.fromkeys(
+        c for r in requirements(study) for c in (r.signal, r.reference) if c))
+    keep = None if draws is None else {int(d) for d in draws}
+    out, left_out, t0 = [], [], None
+    for f in sorted((Path(folder) / "trajectories").glob("draw-*.parquet")):
+        index = f.name[len("draw-"):-len(".parquet")]
+        if keep is not None and not (index.isdigit() and int(index) in keep):
+            left_out.append(f.name)
+            continue
+        fix = ("; delete it to build the report without it, or rerun the campaign into a "
+               "new folder with --trajectories")
+        try:
+            tr = pd.read_parquet(f)
+        except Exception as exc:  # pyarrow's errors (ArrowInvalid, OSError, ...) vary
+            raise AnalysisError(f"trajectory file {str(f)!r}: cannot be read as Parquet "
+                                f"({type(exc).__name__}: {exc}){fix}") from None
+        missing = [c for c in need if c not in tr.columns]
+        if missing:
+            raise AnalysisError(f"trajectory file {str(f)!r}: missing columns {missing!r}{fix}")
+        t = tr["t_s"].to_numpy(float)
+        if t0 is None:
+            t0 = t
+            if not len(t):
+                raise AnalysisError(f"trajectory file {str(f)!r}: no rows{fix}")
+        elif len(t) != len(t0) or not np.allclose(t, t0, rtol=0, atol=1e-12):
+            raise AnalysisError(f"trajectory file {str(f)!r}: {len(t)} samples on another time "
+                                f"axis than the first trajectory's {len(t0)}{fix}")
+        out.append(tr)
+    return out, left_out
+
+
 # ----------------------------------------------------------------------------- report
 def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str, Path]:
-    """Write ``report.html``, ``report.md`` and ``summary.json``; return their paths."""
+    """Write ``report.html``, ``report.md`` and ``summary.json`` into the folder ``out``
+    (default ``folder/report``), all at once; return their paths."""
     folder = Path(folder)
+    out = check_out(out if out is not None else folder / "report",
+                    "--out" if out is not None else "--out (default DIR/report)", REPORT_FILES)
     df, study, manifest = analysis.load_campaign(folder)
-    out = Path(out) if out is not None else folder / "report"
+    if not len(df):
+        raise AnalysisError(f"campaign folder {str(folder)!r}: draws.parquet has no rows; "
+                            "a report needs at least one draw")
+    check_metric_columns(df, study, f"draws table {str(folder / 'draws.parquet')!r}")
     summ = analysis.summary(folder, loaded=(df, study, manifest))
     flags = analysis.requirement_flags(df, study)
     req = pd.DataFrame(summ["requirements"])
@@ -220,7 +282,7 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
             f"{w.column} of every draw against the parameters it is most sensitive to "
             f"({', '.join(strongest)}); red crosses: draws that failed a requirement; the "
             f"bound of {w.name} ({w.text}) dashed where on scale.")
-    trajs = [pd.read_parquet(f) for f in sorted((folder / "trajectories").glob("draw-*.parquet"))]
+    trajs, stray = load_trajectories(folder, study, df["draw"])
     figs["envelopes"] = _figure(
         fig_envelopes(trajs, study),
         f"Envelopes against time of the {len(trajs)} stored trajectories: median and central "
@@ -229,15 +291,29 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     figs = {k: v for k, v in figs.items() if v is not None}
 
     all_row = req[req["requirement"] == "all"].iloc[0]
-    verdict = (f"{int(all_row['passed'])} of {int(all_row['draws'])} draws met every "
-               f"requirement: pass rate {all_row['pass_rate']:.3f}, 95 % interval "
-               f"[{all_row['ci_low']:.3f}, {all_row['ci_high']:.3f}]; failure probability "
-               f"≤ {all_row['failure_upper_bound']:.3g} (one-sided 95 %).")
+    n_ok = int((df["status"] == "ok").sum())
+    verdict = ""
+    if n_ok == 0:
+        verdict = (f"Every one of the {len(df)} draws failed: none has status ok (status "
+                   f"counts {summ['status_counts']}), so each fails every requirement. ")
+    verdict += (f"{int(all_row['passed'])} of {int(all_row['draws'])} draws met every "
+                f"requirement: pass rate {all_row['pass_rate']:.3f}, 95 % interval "
+                f"[{all_row['ci_low']:.3f}, {all_row['ci_high']:.3f}]; failure probability "
+                f"≤ {all_row['failure_upper_bound']:.3g} (one-sided 95 %).")
+    if len(df) == 1:
+        verdict += (" One draw only: the rates and intervals are those of a single trial, "
+                    "no sensitivity or tolerance bound can be estimated.")
     if worst_req is not None:
         w = per.set_index("requirement").loc[worst_req]
+        if np.isfinite(w["worst_value"]):
+            worst_text = (f"worst draw {w['worst_value']:.4g} = "
+                          f"{100 * w['worst_over_bound']:.0f} % of the bound")
+        elif np.isinf(w["worst_value"]):
+            worst_text = f"worst draw {w['worst_value']:g} (not finite)"
+        else:
+            worst_text = "no draw has a finite value of its metric"
         verdict += (f" Weakest requirement: {worst_req} ({reqs[worst_req].text}): pass rate "
-                    f"{w['pass_rate']:.3f}, worst draw {w['worst_value']:.4g} = "
-                    f"{100 * w['worst_over_bound']:.0f} % of the bound.")
+                    f"{w['pass_rate']:.3f}, {worst_text}.")
     if top:
         verdict += " Strongest sensitivities (PRCC): " + "; ".join(
             f"{t['parameter']} → {t['output']} {t['prcc']:+.2f}" for t in top) + "."
@@ -267,6 +343,9 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
         notes.append(f"identifier.estimate = {estimate!r}: f1, f2 and g are held at the prior "
                      "(model.<channel>), so the characteristic-model table shows the prior's "
                      "mismatch with the true model, not an identification error.")
+    if stray:
+        notes.append(f"Left out of the envelopes: {', '.join(stray)} in trajectories/, of draws "
+                     "the draws table does not hold.")
     if not trajs:
         notes.append("No trajectories stored: rerun the campaign command with "
                      "--trajectories I,J,... for the envelopes against time.")
@@ -277,7 +356,6 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
         (ident_title, ident),
         ("Worst draws", worst),
     ]
-    out.mkdir(parents=True, exist_ok=True)
     md = [f"# Robustness report: {study.study.name}", "", f"**{verdict}**", ""]
     md += [f"- {n}" for n in notes] + [""]
     for title, tab in sections:
@@ -303,13 +381,17 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(study.study.name)}"
             f" robustness report</title><style>{css}</style></head><body>{''.join(body)}"
             "</body></html>")
-    paths = {"html": out / "report.html", "md": out / "report.md", "json": out / "summary.json"}
     summ["verdict"] = verdict
     summ["figures"] = list(figs)
-    write_text(paths["html"], page)
-    write_text(paths["md"], "\n".join(md))
-    write_json(paths["json"], summ)
-    return paths
+    texts = dict(zip(REPORT_FILES, (page, "\n".join(md))))
+
+    def fill(tmp: Path):
+        for name, text in texts.items():
+            write_text(tmp / name, text)
+        write_json(tmp / "summary.json", json_ready(summ), allow_nan=False)
+
+    replace_folder(out, fill)  # the report folder appears whole, or not at all
+    return {"html": out / "report.html", "md": out / "report.md", "json": out / "summary.json"}
 
 
 def _figure(png: str | None, caption: str) -> Figure | None:
