@@ -6,7 +6,9 @@ position it had in its chunk (``batch_size``, ``batch_index`` columns), so the e
 runs the same compiled arithmetic on it and its row is reproduced exactly (compared to
 1e-9 below). ``--alone`` runs it as a batch of one instead: faster, agreeing to about
 1e-5 rad (docs/engine.md). Writes ``trajectory.parquet``, ``replay.json`` (the stored
-row, the replayed row and their largest difference) and the single-run figures.
+row, the replayed row and their largest difference; strict JSON, a missing value
+``null``) and the single-run figures, all at once into the output folder. A metric NaN in
+one row only differs by +inf: never reproduced.
 """
 from __future__ import annotations
 
@@ -21,19 +23,31 @@ from ..errors import AnalysisError
 from ..files import replace_folder, write_json, write_parquet
 from .plots import write_figures
 from .statistics import load_campaign
+from .tables import check_out, json_ready
 
 #: the replayed row must reproduce every numeric metric to this absolute tolerance
 TOLERANCE = 1e-9
+#: the files of a replay folder (an existing folder holding only these may be replaced)
+REPLAY_FILES = ("trajectory.parquet", "replay.json", "*.png")
 
 
 def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
            alone: bool = False, figures: bool = True) -> dict:
     """Rerun draw ``draw`` of the campaign in ``folder``; returns the comparison dict."""
     folder = Path(folder)
+    if out is not None:
+        out = check_out(out, "--out", REPLAY_FILES)
     df, study, manifest = load_campaign(folder)
     n = len(df)
-    if not 0 <= int(draw) < n:
-        raise AnalysisError(f"--draw = {draw!r}: the campaign has draws 0 to {n - 1}")
+    if n == 0:
+        raise AnalysisError(f"--draw = {draw!r}: the campaign folder {str(folder)!r} has no "
+                            "draws (draws.parquet has no rows)")
+    if not 0 <= int(draw) < n or not (df["draw"] == int(draw)).any():
+        raise AnalysisError(f"--draw = {draw!r}: outside the campaign's draws; allowed: 0 to "
+                            f"{n - 1} ({n} draws)")
+    if out is None:
+        out = check_out(folder / "replay" / f"draw-{int(draw):06d}",
+                        "--out (default DIR/replay/draw-I)", REPLAY_FILES)
     stored = df.loc[df["draw"] == int(draw)].iloc[0]
     seed = int(stored["seed"])
     table = sample(study, range(n), seed=seed, total=n)
@@ -47,7 +61,13 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
         if c in stored.index and pd.api.types.is_numeric_dtype(row[c]) and \
                 not pd.api.types.is_bool_dtype(row[c]):
             a, b = float(new[c]), float(stored[c])
-            diffs[c] = 0.0 if (np.isnan(a) and np.isnan(b)) else abs(a - b)
+            if np.isnan(a) or np.isnan(b):  # NaN in one row only: not reproduced
+                diffs[c] = 0.0 if (np.isnan(a) and np.isnan(b)) else float("inf")
+            else:
+                diffs[c] = abs(a - b) if a != b else 0.0  # inf == inf: the same
+    if not diffs:
+        raise AnalysisError(f"draws table of {str(folder)!r}: no numeric metric column shared "
+                            "with the replayed row; nothing to compare")
     worst = max(diffs, key=diffs.get)
     result = {"folder": str(folder), "draw": int(draw), "seed": seed,
               "batch_size": size, "batch_index": index, "alone": alone,
@@ -59,14 +79,12 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
                                  stored["status"] == new["status"]),
               "replayed_row": {k: (v.item() if hasattr(v, "item") else v)
                                for k, v in new.items()}}
-    out = Path(out) if out is not None else folder / "replay" / f"draw-{int(draw):06d}"
-
     def fill(tmp: Path):
         write_parquet(tmp / "trajectory.parquet", traj)
         if figures:
             result["figures"] = write_figures(traj, draw_study(study, table.iloc[int(draw)]),
                                               tmp)
-        write_json(tmp / "replay.json", result)
+        write_json(tmp / "replay.json", json_ready(result), allow_nan=False)
 
     replace_folder(out, fill)  # the replay folder appears whole, or not at all
     result["out"] = str(out)
