@@ -44,12 +44,14 @@ def _cmd_run(args) -> int:
     if len(studies) > 1 and len(set(names)) != len(names):
         raise HmcError(f"study.name values {names!r}: must differ when several studies "
                        "are run into one --out folder")
-    from .files import check_output_folder
+    from .files import check_output_folder, check_replaceable
+    from .runner import RUN_FILES
     check_output_folder(args.out, "--out")
     outs = [Path(args.out) if len(studies) == 1 else Path(args.out) / st.study.name
             for _, st in studies]
     for o in outs:
         check_output_folder(o, "--out")
+        check_replaceable(o, "--out", RUN_FILES)
     interrupt.set_message(lambda signum: "the study being run was not written (only the "
                                          "studies reported finished above are in "
                                          f"{str(args.out)!r})",
@@ -120,6 +122,9 @@ def _cmd_compare(args) -> int:
     from .analysis.compare import write_compare
     paths = write_compare(args.dir_a, args.dir_b, args.out)
     res = json.loads(paths["json"].read_text())
+    if res.get("comparable") is False:
+        print("hmc-jax: warning: the two campaigns are not fully comparable (see "
+              "'What differs' in compare.md)", file=sys.stderr)
     for w in res.get("warnings", []):
         print(f"hmc-jax: warning: {w}", file=sys.stderr)
     for r in res["requirements"]:

@@ -15,6 +15,7 @@ neither a half-written output nor its temporary. Every output of hmc_jax goes th
 from __future__ import annotations
 
 import errno
+import fnmatch
 import json
 import math
 import os
@@ -22,6 +23,9 @@ import re
 import shutil
 from pathlib import Path
 from typing import Callable
+
+import numpy as np
+import pandas as pd
 
 from . import interrupt
 from .errors import HmcError
@@ -77,35 +81,31 @@ def write_text(path: str | Path, text: str) -> Path:
     return write_atomic(path, lambda p: p.write_text(text, encoding="utf-8"))
 
 
-def finite_json(obj):
-    """``obj`` with every non-finite float (NaN, ±inf) replaced by None, recursively.
-
-    Strict JSON has no NaN or Infinity; a metric that could not be measured is ``null``.
-    """
+def json_ready(obj):
+    """``obj`` with numpy scalars and arrays as Python values, tuples as lists and every
+    non-finite float (NaN, ±inf) as None: what ``json.dumps(..., allow_nan=False)`` takes."""
+    if isinstance(obj, dict):
+        return {str(k): json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set)):
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return [json_ready(v) for v in obj.tolist()]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: finite_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [finite_json(v) for v in obj]
-    try:  # numpy scalars
-        import numpy as np
-        if isinstance(obj, np.floating):
-            return float(obj) if np.isfinite(obj) else None
-        if isinstance(obj, np.integer):
-            return int(obj)
-        if isinstance(obj, np.bool_):
-            return bool(obj)
-    except ImportError:  # pragma: no cover
-        pass
-    return obj
+    if obj is None or isinstance(obj, (str, int, bool)):
+        return obj
+    if obj is pd.NA or obj is pd.NaT:
+        return None
+    return str(obj)
 
 
 def write_json(path: str | Path, obj, **kw) -> Path:
-    """``path`` holds ``obj`` as indented, strict JSON (NaN/inf as null; ``default=str``)."""
+    """``path`` holds ``obj`` as indented, strict JSON (:func:`json_ready`: NaN/inf as null)."""
     kw.setdefault("default", str)
     kw["allow_nan"] = False
-    text = json.dumps(finite_json(obj), indent=2, **kw)
+    text = json.dumps(json_ready(obj), indent=2, **kw)
     return write_text(path, text + "\n")
 
 
@@ -191,6 +191,33 @@ def check_output_folder(path: str | Path, what: str) -> Path:
     if not os.access(target, os.W_OK | os.X_OK):
         raise HmcError(f"{what} {str(path)!r}: {str(target)!r} is not writable")
     return path
+
+
+def check_replaceable(out: str | Path, what: str, owned: tuple[str, ...]) -> Path:
+    """``out`` as a Path, if it may be replaced whole by this command's output folder.
+
+    ``what`` names the path in the message (``"--out"``, or the default's description);
+    ``owned`` are the file names (glob patterns) the command writes there. Refused
+    (HmcError, nothing written): a path that exists and is not a folder, and a folder
+    holding anything else (it would be lost with the replaced folder).
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise HmcError(f"{what} {str(out)!r}: is a file, not a folder; give the path of "
+                            "a folder (created, or replaced whole if it holds an earlier "
+                            "output)")
+    if out.is_dir():
+        other = sorted(p.name for p in out.iterdir()
+                       if p.is_dir() or not any(fnmatch.fnmatch(p.name, g) for g in owned))
+        if other:
+            shown = ", ".join(other[:5]) + (", ..." if len(other) > 5 else "")
+            raise HmcError(f"{what} {str(out)!r}: the folder holds {len(other)} "
+                                f"entr{'y' if len(other) == 1 else 'ies'} this command does "
+                                f"not write ({shown}) and would be replaced whole; give a new "
+                                f"folder or an earlier output folder (holding only "
+                                f"{', '.join(owned)})")
+    return out
+
 
 
 def remove_stale_temporaries(folder: str | Path) -> list[Path]:

@@ -15,6 +15,10 @@ from .loops.reference import simulate
 from .study import Study
 
 
+#: what ``run`` writes into its folder: an existing folder holding anything else is refused
+RUN_FILES = ("trajectory.parquet", "metrics.json", "*.png")
+
+
 def run_study(study: Study, out: str | Path, progress=None) -> dict:
     """Simulate ``study``, write its outputs to ``out`` (replaced atomically), return metrics."""
     out = Path(out)

@@ -111,14 +111,14 @@ def test_requirement_table_counts_planted_failures():
 
 
 def test_bad_folders_and_tables(tmp_path):
-    with pytest.raises(analysis.AnalysisError, match="not a directory"):
+    with pytest.raises(analysis.AnalysisError, match="not found"):
         analysis.load_campaign(tmp_path / "nope")
     with pytest.raises(analysis.AnalysisError, match="not a campaign folder"):
         analysis.load_campaign(tmp_path)
     (tmp_path / "study.toml").write_text(TINY.read_text())
     (tmp_path / "chunks").mkdir()
     (tmp_path / "manifest.json").write_text(json.dumps(
-        {"identity": {"draws": 6}, "status": "running"}))
+        {"identity": _identity(tmp_path / "study.toml", 6), "status": "running"}))
     _table().iloc[:2].to_parquet(tmp_path / "chunks" / "draws-000000-000001.parquet")
     with pytest.raises(analysis.AnalysisError, match="incomplete: 2 of 6 draws"):
         analysis.load_campaign(tmp_path)
@@ -148,11 +148,18 @@ def test_saltelli_design_and_sobol_indices_reproduce_ishigami():
         _sampling.saltelli_base(3, 1001)
 
 
+def _identity(study_file, n):
+    """The identity the campaign command writes (the stored study's hash included)."""
+    from hmc_jax.campaign.folder import identity
+    from hmc_jax.study import load
+    return identity(load(study_file), n, 7, "mc", "every_step", 2)
+
+
 def _folder(tmp_path, name, df, n):
     d = tmp_path / name
     d.mkdir()
     (d / "study.toml").write_text(TINY.read_text())
-    (d / "manifest.json").write_text(json.dumps({"identity": {"draws": n, "sampler": "mc"},
+    (d / "manifest.json").write_text(json.dumps({"identity": _identity(d / "study.toml", n),
                                                  "status": "complete"}))
     df.to_parquet(d / "draws.parquet")
     return d

@@ -191,7 +191,7 @@ def _folder(root: Path, name: str, df: pd.DataFrame, study_text: str | None = No
     d = root / name
     d.mkdir()
     (d / "study.toml").write_text(study_text or TINY.read_text())
-    ident = identity(load(d / "study.toml"), len(df), 7, "mc", "every_step")
+    ident = identity(load(d / "study.toml"), len(df), 7, "mc", "every_step", 2)
     (d / "manifest.json").write_text(json.dumps({"identity": ident, "status": "complete"}))
     df.to_parquet(d / "draws.parquet", index=False)
     return d

@@ -34,8 +34,8 @@ from ..errors import AnalysisError
 from ..models.channels import MODEL_PARAMS
 from ..study.requirements import requirements
 from . import statistics as analysis
-from .tables import check_metric_columns, check_out, json_ready, markdown_table
-from ..files import replace_folder, write_json, write_text
+from .tables import check_metric_columns, markdown_table
+from ..files import check_replaceable, json_ready, replace_folder, write_json, write_text
 
 ALPHA = 0.05
 #: the files of a compare folder (an existing folder holding only these may be replaced)
@@ -215,7 +215,7 @@ def _table_or(rows: list[dict], drop=(), none: str = "(none)") -> str:
 def write_compare(dir_a, dir_b, out: str | Path | None = None) -> dict[str, Path]:
     """Write ``compare.json`` and ``compare.md`` into the folder ``out`` (default
     DIR_B/compare), both at once; return their paths."""
-    out = check_out(out if out is not None else Path(dir_b) / "compare",
+    out = check_replaceable(out if out is not None else Path(dir_b) / "compare",
                     "--out" if out is not None else "--out (default DIR_B/compare)",
                     COMPARE_FILES)
     res = compare(dir_a, dir_b)
@@ -242,7 +242,7 @@ def write_compare(dir_a, dir_b, out: str | Path | None = None) -> dict[str, Path
     paths = {"json": out / "compare.json", "md": out / "compare.md"}
 
     def fill(tmp: Path):
-        write_json(tmp / "compare.json", json_ready(res), allow_nan=False)
+        write_json(tmp / "compare.json", res)
         write_text(tmp / "compare.md", "\n".join(md))
 
     replace_folder(out, fill)  # the compare folder appears whole, or not at all

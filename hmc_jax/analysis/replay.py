@@ -20,10 +20,9 @@ import pandas as pd
 from ..campaign.chunks import run_draw
 from ..campaign.draws import draw_study, sample
 from ..errors import AnalysisError
-from ..files import replace_folder, write_json, write_parquet
+from ..files import check_replaceable, replace_folder, write_json, write_parquet
 from .plots import write_figures
 from .statistics import load_campaign
-from .tables import check_out, json_ready
 
 #: the replayed row must reproduce every numeric metric to this absolute tolerance
 TOLERANCE = 1e-9
@@ -36,7 +35,7 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
     """Rerun draw ``draw`` of the campaign in ``folder``; returns the comparison dict."""
     folder = Path(folder)
     if out is not None:
-        out = check_out(out, "--out", REPLAY_FILES)
+        out = check_replaceable(out, "--out", REPLAY_FILES)
     df, study, manifest = load_campaign(folder)
     n = len(df)
     if n == 0:
@@ -46,7 +45,7 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
         raise AnalysisError(f"--draw = {draw!r}: outside the campaign's draws; allowed: 0 to "
                             f"{n - 1} ({n} draws)")
     if out is None:
-        out = check_out(folder / "replay" / f"draw-{int(draw):06d}",
+        out = check_replaceable(folder / "replay" / f"draw-{int(draw):06d}",
                         "--out (default DIR/replay/draw-I)", REPLAY_FILES)
     stored = df.loc[df["draw"] == int(draw)].iloc[0]
     seed = int(stored["seed"])
@@ -84,7 +83,7 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
         if figures:
             result["figures"] = write_figures(traj, draw_study(study, table.iloc[int(draw)]),
                                               tmp)
-        write_json(tmp / "replay.json", json_ready(result), allow_nan=False)
+        write_json(tmp / "replay.json", result)
 
     replace_folder(out, fill)  # the replay folder appears whole, or not at all
     result["out"] = str(out)

@@ -32,10 +32,10 @@ import pandas as pd  # noqa: E402
 
 from . import statistics as analysis  # noqa: E402
 from .plots import axis_limits, off_scale_note  # noqa: E402
-from .tables import (check_metric_columns, check_out, html_table, json_ready,  # noqa: E402
+from .tables import (check_metric_columns, html_table,  # noqa: E402
                      markdown_table)
 from ..errors import AnalysisError  # noqa: E402
-from ..files import replace_folder, write_json, write_text  # noqa: E402
+from ..files import check_replaceable, replace_folder, write_json, write_text  # noqa: E402
 from ..study.requirements import requirements  # noqa: E402
 
 #: Envelopes against time: the median and two central bands (%), with their shading.
@@ -243,7 +243,7 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     """Write ``report.html``, ``report.md`` and ``summary.json`` into the folder ``out``
     (default ``folder/report``), all at once; return their paths."""
     folder = Path(folder)
-    out = check_out(out if out is not None else folder / "report",
+    out = check_replaceable(out if out is not None else folder / "report",
                     "--out" if out is not None else "--out (default DIR/report)", REPORT_FILES)
     df, study, manifest = analysis.load_campaign(folder)
     if not len(df):
@@ -388,7 +388,7 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     def fill(tmp: Path):
         for name, text in texts.items():
             write_text(tmp / name, text)
-        write_json(tmp / "summary.json", json_ready(summ), allow_nan=False)
+        write_json(tmp / "summary.json", summ)
 
     replace_folder(out, fill)  # the report folder appears whole, or not at all
     return {"html": out / "report.html", "md": out / "report.md", "json": out / "summary.json"}

@@ -61,7 +61,9 @@ def load_campaign(folder: str | Path) -> tuple[pd.DataFrame, Study, dict]:
 
 
 def check_table(df: pd.DataFrame, n: int | None = None) -> None:
-    """Refuse a table with missing columns, duplicate draws or a wrong row count."""
+    """Refuse a table with no rows, missing columns, duplicate draws or a wrong row count."""
+    if len(df) == 0:
+        raise AnalysisError("draws table has no rows (a campaign has at least one draw)")
     missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
     if missing:
         raise AnalysisError(f"draws table: missing columns {missing!r} "
