@@ -17,7 +17,7 @@ import traceback
 from pathlib import Path
 
 from . import interrupt
-from .errors import CampaignError, HmcError
+from .errors import CampaignError, CampaignIncomplete, HmcError
 
 
 class _Progress:
@@ -81,8 +81,13 @@ def _cmd_campaign(args) -> int:
         lambda signum: f"{folder.done_count(Path(out))} draws are stored in {str(out)!r}; "
                        f"the same command resumes the campaign: {folder.command_line()}",
         after_progress_bar=not args.quiet)
+    if args.workers is not None and args.scheduler is not None:
+        raise CampaignError(f"--workers {args.workers} and --scheduler {args.scheduler!r}: "
+                            "give one of them (a new local cluster, or an existing one)")
     path = run_campaign(args.study, out, draws=args.draws, chunk=args.chunk,
-                        seed=args.seed, trajectories=traj, progress=not args.quiet)
+                        seed=args.seed, trajectories=traj, progress=not args.quiet,
+                        workers=args.workers, scheduler=args.scheduler,
+                        compile_cache=args.compile_cache)
     import pandas as pd
     df = pd.read_parquet(path)
     print(f"{path}: {len(df)} draws, {int(df['passed'].sum())} passed every requirement, "
@@ -167,6 +172,13 @@ def main(argv=None) -> int:
     c.add_argument("--seed", type=int, default=None, help="campaign seed (default: the study's)")
     c.add_argument("--trajectories", default="", help="comma-separated draw indices whose "
                    "full trajectories are written")
+    c.add_argument("--workers", type=int, default=None, help="run the chunks on a Dask "
+                   "LocalCluster of N worker processes (one thread each), started and closed "
+                   "by the command")
+    c.add_argument("--scheduler", default=None, help="run the chunks on an existing Dask "
+                   "cluster: tcp://HOST:PORT or a scheduler file")
+    c.add_argument("--compile-cache", default=None, metavar="DIR", help="JAX persistent "
+                   "compilation cache folder (new workers and reruns load instead of compiling)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(fn=_cmd_campaign)
     rp = sub.add_parser("replay", help="rerun one draw of a campaign from its folder")
@@ -198,6 +210,9 @@ def main(argv=None) -> int:
     except HmcError as exc:
         print(f"hmc-jax: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except CampaignIncomplete as exc:
+        print(f"hmc-jax: error: {_one_line(exc)}", file=sys.stderr)
+        return 1
     except OSError as exc:  # a full disk, a read error, a folder removed underneath
         where = " ".join(repr(str(f)) for f in (exc.filename, exc.filename2) if f)
         print(f"hmc-jax: error: {where + ': ' if where else ''}{exc.strerror or exc} "

@@ -33,3 +33,8 @@ class CampaignError(HmcError):
 
 class AnalysisError(HmcError):
     """A folder or table that cannot be analysed, or a bad statistics argument."""
+
+
+class CampaignIncomplete(RuntimeError):
+    """Not an input error (exit 1, not 2): chunks a Dask cluster could not run (their
+    workers kept dying); the folder holds every other chunk and the same command resumes."""

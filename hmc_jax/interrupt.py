@@ -32,6 +32,7 @@ _critical = threading.RLock()
 _discard: set[Path] = set()
 _message: list[Callable[[int], str]] = [lambda signum: ""]
 _newline = [False]
+_on_stop: list[Callable[[], None]] = []
 
 
 @contextlib.contextmanager
@@ -62,6 +63,12 @@ def set_message(message: Callable[[int], str], after_progress_bar: bool = False)
     _newline[0] = after_progress_bar
 
 
+def on_stop(callback: Callable[[], None]) -> None:
+    """Call ``callback()`` when an interrupt stops the process (e.g. end worker processes)."""
+    if callback not in _on_stop:
+        _on_stop.append(callback)
+
+
 def exit_code(signum: int) -> int:
     return 128 + int(signum)
 
@@ -70,6 +77,11 @@ def _stop(signum: int) -> None:
     _critical.acquire()  # wait for a rename in progress; none starts after this
     for p in list(_discard):
         shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    for callback in _on_stop:
+        try:
+            callback()
+        except Exception:  # noqa: BLE001 - the exit must happen whatever a callback does
+            pass
     try:
         line = _message[0](signum)
     except Exception as exc:  # noqa: BLE001 - the exit must happen whatever the message does

@@ -359,6 +359,16 @@ def load(path: str | Path) -> Study:
     return from_dict(table)
 
 
+def loads(text: str, where: str = "<study text>") -> Study:
+    """Validate a study given as TOML text (``where`` names it in messages)."""
+    return from_dict(_parse(text.removeprefix("\ufeff"), where))
+
+
+def read_text(path: str | Path) -> str:
+    """A study file's text (UTF-8, byte-order mark dropped), or StudyError naming it."""
+    return _read_text(Path(path))
+
+
 def _read_text(path: Path) -> str:
     """The file's text, decoded as UTF-8 without a byte-order mark."""
     name = repr(str(path))
@@ -378,7 +388,7 @@ def _read_text(path: Path) -> str:
                          "UTF-8") from None
 
 
-def _parse(text: str, path: Path) -> dict:
+def _parse(text: str, path) -> dict:
     """The TOML table of ``text``; a NUL or other control character is a TOML error."""
     try:
         return tomllib.loads(text)
@@ -392,5 +402,5 @@ def describe() -> str:
     return "\n".join(_d(Study))
 
 
-__all__ = ["Study", "load", "from_dict", "describe", "StudyError", "Dispersion",
+__all__ = ["Study", "load", "loads", "read_text", "from_dict", "describe", "StudyError", "Dispersion",
            "DISPERSABLE", "DISTRIBUTIONS"]
