@@ -1,0 +1,238 @@
+"""Campaigns on Dask (issue 11): the same rows whatever runs the chunks, every draw
+exactly once when a worker dies or the command is interrupted, an existing scheduler,
+and the bad inputs of the executor options.
+
+The reference is the session's in-process ``tiny_campaign``. Worker processes compile
+the engine once each; a module-wide persistent compilation cache (``--compile-cache``)
+lets later workers load it instead.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+pytest.importorskip("distributed")
+
+from hmc_jax.campaign.run import run_campaign  # noqa: E402
+from hmc_jax.cli import main  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
+pytestmark = pytest.mark.timeout(1200)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("xla-cache")
+
+
+@pytest.fixture(scope="module")
+def env():
+    return dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+def _same_rows(out: Path, ref: pd.DataFrame):
+    df = pd.read_parquet(out / "draws.parquet")
+    assert list(df["draw"]) == list(range(len(ref)))  # every draw exactly once
+    pd.testing.assert_frame_equal(df, ref, check_exact=True)
+
+
+def _chunks_record(out: Path) -> list[dict]:
+    return json.loads((out / "manifest.json").read_text())["runs"][-1]["chunks"]
+
+
+def test_two_workers_give_the_in_process_rows(tiny_campaign, tmp_path, capsys, cache):
+    ref, full = tiny_campaign
+    out = tmp_path / "c"
+    rc = main(["campaign", str(TINY), "--out", str(out), "--workers", "2", "--quiet",
+               "--compile-cache", str(cache)])
+    assert rc == 0, capsys.readouterr().err
+    _same_rows(out, full)
+    run = json.loads((out / "manifest.json").read_text())["runs"][-1]
+    assert run["executor"] == {"kind": "dask", "workers": 2, "compile_cache": str(cache)}
+    assert sorted(r["first"] for r in run["chunks"]) == [0, 2, 4]
+    assert all(r["worker"].startswith("tcp://") for r in run["chunks"])
+    assert len(run["first_chunk_s_per_process"]) in (1, 2)
+    assert any(cache.iterdir()), "the workers wrote no compiled program to the cache"
+
+
+def test_a_worker_killed_mid_task_costs_only_its_task(tiny_campaign, tmp_path):
+    """Library use with the caller's Client; one worker SIGKILLed while it runs a chunk
+    (cold: it is compiling), the nanny restarts it, the scheduler reruns the task."""
+    import dask
+    from distributed import Client, LocalCluster
+    _, full = tiny_campaign
+    out = tmp_path / "c"
+    with dask.config.set({"distributed.worker.multiprocessing-method": "spawn"}):
+        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=50)
+    client = Client(cluster)
+    try:
+        pids = client.run(os.getpid)
+        result: dict = {}
+
+        def go():
+            try:
+                result["path"] = run_campaign(TINY, out, progress=False, client=client)
+            except BaseException as exc:  # noqa: BLE001 - reported by the assertion below
+                result["exc"] = exc
+        t = threading.Thread(target=go)
+        t.start()
+        victim = None
+        t0 = time.time()
+        while victim is None and time.time() - t0 < 300:
+            busy = [w for w, tasks in client.processing().items() if tasks]
+            if busy:
+                victim = busy[0]
+            time.sleep(0.2)
+        assert victim is not None, "no task started"
+        time.sleep(3.0)  # inside the task (a cold compile takes about a minute)
+        assert client.processing().get(victim), "the task ended before the kill"
+        os.kill(pids[victim], signal.SIGKILL)
+        t.join(timeout=900)
+        assert "exc" not in result, result.get("exc")
+        _same_rows(out, full)
+        assert pids[victim] not in {r["pid"] for r in _chunks_record(out)}
+    finally:
+        client.close()
+        cluster.close()
+
+
+def _wait_for_chunk(out: Path, proc, timeout=600):
+    t0 = time.time()
+    while time.time() - t0 < timeout and proc.poll() is None:
+        if (out / "chunks").exists() and list((out / "chunks").glob("draws-*.parquet")):
+            return
+        time.sleep(0.05)
+
+
+def test_interrupted_on_workers_resumed_in_process_and_back(tiny_campaign, tmp_path, env,
+                                                            cache):
+    """Ctrl-C a --workers 2 campaign after its first chunk: exit 130, its worker
+    processes end with it; the rest runs in-process. Then the other way round."""
+    import psutil
+    _, full = tiny_campaign
+    out = tmp_path / "a"
+    cmd = [sys.executable, "-m", "hmc_jax.cli", "campaign", str(TINY), "--out", str(out),
+           "--quiet", "--compile-cache", str(cache)]
+    proc = subprocess.Popen(cmd + ["--workers", "2"], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    _wait_for_chunk(out, proc)
+    children = psutil.Process(proc.pid).children(recursive=True)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=120)[1]
+    if proc.returncode == 0:
+        pytest.skip("finished before the signal")
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    gone, alive = psutil.wait_procs(children, timeout=30)
+    assert not alive, f"worker processes left running: {alive}"
+    assert len(list((out / "chunks").glob("draws-*"))) < 3
+    run_campaign(TINY, out, progress=False)  # in-process
+    _same_rows(out, full)
+
+    back = tmp_path / "b"
+    proc = subprocess.Popen(cmd[:6] + [str(back)] + cmd[7:], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    _wait_for_chunk(back, proc)
+    proc.kill()
+    proc.wait()
+    assert main([*cmd[3:6], str(back), *cmd[7:], "--workers", "2"]) == 0
+    _same_rows(back, full)
+
+
+def test_an_existing_scheduler_and_worker(tiny_campaign, tmp_path, env, cache):
+    """``dask scheduler`` and ``dask worker`` started as processes on 127.0.0.1."""
+    _, full = tiny_campaign
+    dask_cli = Path(sys.executable).with_name("dask")
+    sched_file = tmp_path / "scheduler.json"
+    sched = subprocess.Popen([str(dask_cli), "scheduler", "--host", "127.0.0.1", "--port", "0",
+                              "--no-dashboard", "--scheduler-file", str(sched_file)], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = None
+    try:
+        t0 = time.time()
+        while not sched_file.exists() and time.time() - t0 < 60:
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        worker = subprocess.Popen([str(dask_cli), "worker", address, "--nthreads", "1",
+                                   "--nworkers", "1", "--no-dashboard"], env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        out = tmp_path / "c"
+        res = subprocess.run([sys.executable, "-m", "hmc_jax.cli", "campaign", str(TINY),
+                              "--out", str(out), "--quiet", "--scheduler", address,
+                              "--compile-cache", str(cache)], env=env, capture_output=True,
+                             text=True, timeout=900)
+        assert res.returncode == 0, res.stderr
+        _same_rows(out, full)
+        assert len({r["worker"] for r in _chunks_record(out)}) == 1  # the one worker
+        # a scheduler file works too
+        out2 = tmp_path / "c2"
+        assert main(["campaign", str(TINY), "--out", str(out2), "--quiet", "--scheduler",
+                     str(sched_file), "--compile-cache", str(cache)]) == 0
+        _same_rows(out2, full)
+    finally:
+        for p in (worker, sched):
+            if p is not None:
+                p.terminate()
+                p.wait(timeout=60)
+
+
+def test_workers_running_another_version_are_named(tmp_path, env):
+    """A worker whose hmc_jax reports another version (a --preload changes it) is
+    detected and named before any chunk runs; nothing is written."""
+    dask_cli = Path(sys.executable).with_name("dask")
+    pre = tmp_path / "other_version.py"
+    pre.write_text("import hmc_jax\nhmc_jax.__version__ = '0.0.0-other'\n")
+    sched_file = tmp_path / "s.json"
+    sched = subprocess.Popen([str(dask_cli), "scheduler", "--host", "127.0.0.1", "--port", "0",
+                              "--no-dashboard", "--scheduler-file", str(sched_file)], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = None
+    try:
+        t0 = time.time()
+        while not sched_file.exists() and time.time() - t0 < 60:
+            time.sleep(0.1)
+        worker = subprocess.Popen([str(dask_cli), "worker", "--scheduler-file", str(sched_file),
+                                   "--nthreads", "1", "--no-dashboard", "--preload", str(pre)],
+                                  env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        res = subprocess.run([sys.executable, "-m", "hmc_jax.cli", "campaign", str(TINY),
+                              "--out", str(tmp_path / "o"), "--quiet", "--scheduler",
+                              str(sched_file)], env=env, capture_output=True, text=True,
+                             timeout=300)
+        assert res.returncode == 2, res.stderr
+        assert "0.0.0-other" in res.stderr and "tcp://127.0.0.1" in res.stderr
+        assert not (tmp_path / "o").exists()
+    finally:
+        for p in (worker, sched):
+            if p is not None:
+                p.terminate()
+                p.wait(timeout=60)
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--workers", "0"], ["--workers", "0", ">= 1"]),
+    (["--workers", "-2"], ["--workers", "-2"]),
+    (["--workers", "2", "--scheduler", "tcp://127.0.0.1:8786"], ["--workers", "--scheduler",
+                                                                  "one of them"]),
+    (["--scheduler", "nowhere"], ["--scheduler", "'nowhere'", "tcp://HOST:PORT"]),
+    (["--scheduler", "tcp://127.0.0.1:9"], ["--scheduler", "cannot reach"]),
+])
+def test_bad_executor_arguments(tmp_path, capsys, args, words):
+    rc = main(["campaign", str(TINY), "--out", str(tmp_path / "o"), "--quiet", *args])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("hmc-jax: error:"), err
+    for w in words:
+        assert w in err, (w, err)
+    assert list(tmp_path.iterdir()) == []
