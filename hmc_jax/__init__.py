@@ -27,14 +27,15 @@ above it, plus ``errors``, ``enums``, ``files``):
     ``sampling`` unit-cube designs (mc, lhs, sobol, saltelli) · ``draws`` the draw
     table and the engine's batched inputs · ``folder`` the folder protocol ·
     ``chunks`` a chunk (or one draw) through the engine · ``records`` outcome → rows ·
-    ``run`` the ``hmc-jax campaign`` driver
+    ``plan`` the campaign as chunk tasks (pure, run anywhere) · ``executors``
+    in-process or Dask workers · ``run`` the ``hmc-jax campaign`` driver
 - ``analysis``     what is read back
     ``metrics`` single-run metrics · ``statistics`` campaign statistics and intervals ·
     ``report`` HTML/Markdown/JSON report · ``compare`` two campaigns · ``replay`` one
     draw rerun · ``plots`` single-run figures · ``tables``
 - ``runner``, ``cli``  the ``hmc-jax run`` writer and the command line on top
 - ``errors`` every exception · ``enums`` statuses as data under jit · ``files``
-  atomic writes
+  atomic writes · ``interrupt`` Ctrl-C and SIGTERM
 """
 __version__ = "0.1.0"
 
