@@ -1,7 +1,7 @@
 """Campaign throughput in-process and on Dask workers, and the compile cache, on the same draws.
 
     python benchmarks/scaling.py --json OUT.json [--study studies/mc/aero_uniform.toml]
-        [--draws 32] [--chunk 8] [--duration-s 8]
+        [--draws 16] [--chunk 8] [--duration-s 6]
 
 Each configuration is a real ``hmc-jax campaign`` command (a fresh process, a fresh
 folder) on the same study, seed, draws and chunk size; the study's ``sim.duration_s``
@@ -73,9 +73,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", required=True)
     ap.add_argument("--study", default=str(ROOT / "studies" / "mc" / "aero_uniform.toml"))
-    ap.add_argument("--draws", type=int, default=32)
+    ap.add_argument("--draws", type=int, default=16)
     ap.add_argument("--chunk", type=int, default=8)
-    ap.add_argument("--duration-s", type=float, default=8.0)
+    ap.add_argument("--duration-s", type=float, default=6.0)
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
