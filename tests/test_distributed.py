@@ -8,6 +8,7 @@ lets later workers load it instead.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -150,9 +151,10 @@ def test_interrupted_on_workers_resumed_in_process_and_back(tiny_campaign, tmp_p
     _same_rows(back, full)
 
 
-def test_an_existing_scheduler_and_worker(tiny_campaign, tmp_path, env, cache):
-    """``dask scheduler`` and ``dask worker`` started as processes on 127.0.0.1."""
-    _, full = tiny_campaign
+@contextlib.contextmanager
+def _scheduler_and_worker(tmp_path: Path, env: dict, *worker_args: str):
+    """``dask scheduler`` and one ``dask worker`` (one thread) as processes on 127.0.0.1;
+    yields the scheduler file. Both are terminated on exit."""
     dask_cli = Path(sys.executable).with_name("dask")
     sched_file = tmp_path / "scheduler.json"
     sched = subprocess.Popen([str(dask_cli), "scheduler", "--host", "127.0.0.1", "--port", "0",
@@ -163,10 +165,22 @@ def test_an_existing_scheduler_and_worker(tiny_campaign, tmp_path, env, cache):
         t0 = time.time()
         while not sched_file.exists() and time.time() - t0 < 60:
             time.sleep(0.1)
-        address = json.loads(sched_file.read_text())["address"]
-        worker = subprocess.Popen([str(dask_cli), "worker", address, "--nthreads", "1",
-                                   "--nworkers", "1", "--no-dashboard"], env=env,
+        worker = subprocess.Popen([str(dask_cli), "worker", "--scheduler-file", str(sched_file),
+                                   "--nthreads", "1", "--no-dashboard", *worker_args], env=env,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        yield sched_file
+    finally:
+        for p in (worker, sched):
+            if p is not None:
+                p.terminate()
+                p.wait(timeout=60)
+
+
+def test_an_existing_scheduler_and_worker(tiny_campaign, tmp_path, env, cache):
+    """``dask scheduler`` and ``dask worker`` started as processes on 127.0.0.1."""
+    _, full = tiny_campaign
+    with _scheduler_and_worker(tmp_path, env) as sched_file:
+        address = json.loads(sched_file.read_text())["address"]
         out = tmp_path / "c"
         res = subprocess.run([sys.executable, "-m", "hmc_jax.cli", "campaign", str(TINY),
                               "--out", str(out), "--quiet", "--scheduler", address,
@@ -180,31 +194,14 @@ def test_an_existing_scheduler_and_worker(tiny_campaign, tmp_path, env, cache):
         assert main(["campaign", str(TINY), "--out", str(out2), "--quiet", "--scheduler",
                      str(sched_file), "--compile-cache", str(cache)]) == 0
         _same_rows(out2, full)
-    finally:
-        for p in (worker, sched):
-            if p is not None:
-                p.terminate()
-                p.wait(timeout=60)
 
 
 def test_workers_running_another_version_are_named(tmp_path, env):
     """A worker whose hmc_jax reports another version (a --preload changes it) is
     detected and named before any chunk runs; nothing is written."""
-    dask_cli = Path(sys.executable).with_name("dask")
     pre = tmp_path / "other_version.py"
     pre.write_text("import hmc_jax\nhmc_jax.__version__ = '0.0.0-other'\n")
-    sched_file = tmp_path / "s.json"
-    sched = subprocess.Popen([str(dask_cli), "scheduler", "--host", "127.0.0.1", "--port", "0",
-                              "--no-dashboard", "--scheduler-file", str(sched_file)], env=env,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    worker = None
-    try:
-        t0 = time.time()
-        while not sched_file.exists() and time.time() - t0 < 60:
-            time.sleep(0.1)
-        worker = subprocess.Popen([str(dask_cli), "worker", "--scheduler-file", str(sched_file),
-                                   "--nthreads", "1", "--no-dashboard", "--preload", str(pre)],
-                                  env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    with _scheduler_and_worker(tmp_path, env, "--preload", str(pre)) as sched_file:
         res = subprocess.run([sys.executable, "-m", "hmc_jax.cli", "campaign", str(TINY),
                               "--out", str(tmp_path / "o"), "--quiet", "--scheduler",
                               str(sched_file)], env=env, capture_output=True, text=True,
@@ -212,11 +209,6 @@ def test_workers_running_another_version_are_named(tmp_path, env):
         assert res.returncode == 2, res.stderr
         assert "0.0.0-other" in res.stderr and "tcp://127.0.0.1" in res.stderr
         assert not (tmp_path / "o").exists()
-    finally:
-        for p in (worker, sched):
-            if p is not None:
-                p.terminate()
-                p.wait(timeout=60)
 
 
 @pytest.mark.parametrize("args,words", [

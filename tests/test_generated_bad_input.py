@@ -226,6 +226,16 @@ def test_writer_round_trips_the_bases():
         study_mod.from_dict(base)  # every base is a valid study
 
 
+def _counted(name, counts, prop):
+    """Run the property ``prop`` with ``counts`` cleared, then print them and the time."""
+    t0 = time.perf_counter()
+    counts.clear()
+    try:
+        prop()
+    finally:
+        _report(name, counts, t0)
+
+
 def _report(name, counts, t0):
     print(f"\n{name}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
           + f" ({time.perf_counter() - t0:.0f} s)")
@@ -261,12 +271,7 @@ def _load_property(example):
 def test_load_gives_a_study_or_a_study_error_naming_the_key():
     """study.load: a Study, or a one-line StudyError that names the mutated key (a
     deleted key takes its default, so the error may name the key it conflicts with)."""
-    t0 = time.perf_counter()
-    LOAD_COUNTS.clear()
-    try:
-        _load_property()
-    finally:
-        _report("study.load", LOAD_COUNTS, t0)
+    _counted("study.load", LOAD_COUNTS, _load_property)
     assert LOAD_COUNTS["escapes"] == 0
     assert LOAD_COUNTS["accepted"] > 0 and LOAD_COUNTS["refused"] > 0
 
@@ -334,11 +339,6 @@ def test_run_accepts_with_complete_outputs_or_refuses_writing_nothing():
     """``hmc-jax run``: exit 0 and a complete folder, or exit 2, one error line, nothing
     written. Refused examples all go through the CLI; accepted ones are simulated up to
     RUN_BUDGET (a few seconds each), the rest only loaded."""
-    t0 = time.perf_counter()
-    RUN_COUNTS.clear()
-    try:
-        _run_property()
-    finally:
-        _report("hmc-jax run", RUN_COUNTS, t0)
+    _counted("hmc-jax run", RUN_COUNTS, _run_property)
     assert RUN_COUNTS["escapes"] == 0
     assert RUN_COUNTS["simulated"] > 0 and RUN_COUNTS["refused"] > 0
