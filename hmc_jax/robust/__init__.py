@@ -1,0 +1,12 @@
+"""Where does the controller fail? Worst-case search, rare-event probabilities and the
+robustness margin (docs/rare-events.md).
+
+- :mod:`.cmaes` — CMA-ES (the ``cma`` package) over a box, one generation per batch;
+- :mod:`.subset` — subset simulation (Au & Beck 2001) in standard normal space, one
+  batch per Markov-chain step;
+- :mod:`.space` — a study's dispersion space as search coordinates and as standard
+  normal coordinates, and the scaled study of ``[dispersions] scale``;
+- :mod:`.evaluate` — points of those spaces → table rows through the batched engine;
+- :mod:`.search`, :mod:`.rare`, :mod:`.margin` — the ``hmc-jax search``, ``rare`` and
+  ``margin`` commands.
+"""
