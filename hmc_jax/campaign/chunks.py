@@ -43,6 +43,7 @@ def run_chunk(study: Study, table: pd.DataFrame, ids: Sequence[int], size: int, 
     except Exception as exc:  # noqa: BLE001 - one failing chunk is data, not a crash
         rows = pd.DataFrame({"draw": list(ids), "status": records.ERROR, "passed": False,
                              "error": f"{type(exc).__name__}: {exc}"})
+        rows = records.with_margin(rows, study)  # -inf: a failure, as data
     rows.insert(1, "seed", seed)
     # where the draw ran: a replay in a batch of the same size at the same position runs
     # the same compiled arithmetic, bitwise (tests/test_engine.py); a batch of one agrees

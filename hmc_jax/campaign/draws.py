@@ -82,13 +82,23 @@ def sample(study: Study, draws: Sequence[int] | range, *, seed: int | None = Non
             or not 1 <= total <= MAX_DRAWS:
         raise SamplingError(f"total = {total!r}: must be an integer in [1, {MAX_DRAWS}]")
     idx = _indices(draws, camp.sampler, int(total))
-    items = study.dispersions.items()
     random_names = study.dispersions.random_names()
     u = _sampling.unit_points(camp.sampler, int(seed), idx, random_names, int(total))
-    cols = {"draw": idx}
-    for name, d in items:
+    return table_of_points(study, u, idx)
+
+
+def table_of_points(study: Study, u: np.ndarray, draws: np.ndarray) -> pd.DataFrame:
+    """The draw table of unit-cube points ``u`` ((B, d), column j the coordinate of
+    ``random_names()[j]``) under indices ``draws``: each value the inverse CDF of its
+    dispersion at its coordinate (:func:`hmc_jax.campaign.sampling.ppf`), ``fixed``
+    ones their value. :func:`sample` is this at the sampler's points; the worst-case
+    search and subset simulation (:mod:`hmc_jax.robust`) choose ``u`` themselves."""
+    random_names = study.dispersions.random_names()
+    u = np.asarray(u, dtype=float).reshape(len(draws), len(random_names))
+    cols = {"draw": np.asarray(draws, dtype=np.int64)}
+    for name, d in study.dispersions.items():
         cols[name] = (_sampling.ppf(d, u[:, random_names.index(name)])
-                      if d.dist != "fixed" else _sampling.ppf(d, np.zeros(len(idx))))
+                      if d.dist != "fixed" else _sampling.ppf(d, np.zeros(len(draws))))
     return pd.DataFrame(cols)
 
 
@@ -216,5 +226,5 @@ def draw_inputs(study: Study, table: pd.DataFrame) -> DrawInputs:
     )
 
 
-__all__ = ["NAMES", "dispersed", "sample", "draw_study", "batched_plant_params",
+__all__ = ["NAMES", "dispersed", "sample", "table_of_points", "draw_study", "batched_plant_params",
            "batch_axes", "DrawInputs", "draw_inputs", "engine_draws"]

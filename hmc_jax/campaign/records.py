@@ -2,7 +2,9 @@
 
 Column names and definitions are those of ``metrics.json`` (:mod:`hmc_jax.analysis.metrics`),
 in degrees at this edge; channels a plant does not simulate are NaN. ``passed`` is
-the conjunction of the paper's claims (:func:`hmc_jax.study.requirements.claims`).
+the conjunction of the paper's claims (:func:`hmc_jax.study.requirements.claims`);
+``margin`` the smallest normalised requirement margin, ``margin_requirement`` the
+requirement attaining it (:func:`hmc_jax.study.requirements.margins`).
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ from ..loops import engine
 from ..models.channels import MODEL_PARAMS, PARAM_NAMES, RATES, SURFACES, rates_of, surfaces_of
 from ..models.units import RAD
 from ..study import Study
-from ..study.requirements import claims
+from ..study.requirements import claims, margins
 
 #: ``status`` of a row of the draw table: the engine's draw statuses, and ``error`` for
 #: a chunk whose program raised (its exception text is in the ``error`` column).
@@ -70,4 +72,15 @@ def outcome_rows(out: engine.Outcome, study: Study, draws: np.ndarray) -> pd.Dat
         cl = claims(m, study)
         r["passed"] = bool(cl["all"]) and r["status"] == "ok"
         rows.append(r)
-    return pd.DataFrame(rows)
+    return with_margin(pd.DataFrame(rows), study)
+
+
+def with_margin(rows: pd.DataFrame, study: Study) -> pd.DataFrame:
+    """``rows`` with ``margin`` and ``margin_requirement`` after ``passed``
+    (:func:`hmc_jax.study.requirements.margins`; ``passed ⇔ margin ≥ 0``)."""
+    rows = rows.drop(columns=["margin", "margin_requirement"], errors="ignore")
+    m, which = margins(rows, study)
+    at = rows.columns.get_loc("passed") + 1 if "passed" in rows else len(rows.columns)
+    rows.insert(at, "margin", m)
+    rows.insert(at + 1, "margin_requirement", which)
+    return rows

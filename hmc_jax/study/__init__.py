@@ -19,7 +19,7 @@ from pathlib import Path
 
 from ._schema import build, spec
 from .dispersion import (DISPERSABLE, DISTRIBUTIONS, Dispersion,  # noqa: F401
-                         DispersionsSection, check_dispersions)
+                         DispersionsSection, apply_scale, check_dispersions)
 from ..errors import StudyError
 from ..models.channels import MODEL_PARAMS, channels_of
 from ..models.params import PAPER_AERO_RANGES, WINGED_CONE_INERTIA
@@ -344,8 +344,11 @@ class Study:
 
 
 def from_dict(table: dict) -> Study:
-    """Validate a parsed study mapping. Raises StudyError (a ValueError)."""
-    return build(Study, table, "")
+    """Validate a parsed study mapping. Raises StudyError (a ValueError).
+
+    ``[dispersions] scale`` is applied here, after the study as written is validated:
+    the returned study's dispersions are the scaled ones (``apply_scale``)."""
+    return apply_scale(build(Study, table, ""))
 
 
 def load(path: str | Path) -> Study:

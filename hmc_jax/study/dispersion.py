@@ -135,8 +135,12 @@ def _dispersions_random_names(self) -> tuple[str, ...]:
 
 DispersionsSection = dataclasses.make_dataclass(
     "DispersionsSection",
-    [(name, Dispersion | None, spec(None, doc=f"disperses {sec}.{key}"))
-     for name, (sec, key) in DISPERSABLE.items()],
+    [("scale", float, spec(1.0, lo=0.0, lo_open=True,
+                           doc="every dispersion scaled by this factor about the study's "
+                               "own (nominal) value of its key: uniform/truncnormal bounds, "
+                               "normal mean offset and std, fixed value (hmc-jax margin)"))]
+    + [(name, Dispersion | None, spec(None, doc=f"disperses {sec}.{key}"))
+       for name, (sec, key) in DISPERSABLE.items()],
     frozen=True,
     namespace={"__post_init__": _dispersions_post_init, "check": _dispersions_check,
                "items": _dispersions_items, "names": _dispersions_names,
@@ -144,6 +148,65 @@ DispersionsSection = dataclasses.make_dataclass(
                "__doc__": "``[dispersions.NAME]`` tables; absent: the study value is used "
                           "in every draw.", "__module__": __name__},
 )
+
+
+def nominal(study, name: str) -> float:
+    """The study's own value of the key dispersion NAME replaces (its nominal value)."""
+    sec, key = DISPERSABLE[name]
+    return float(getattr(getattr(study, sec), key))
+
+
+def scaled(d: Dispersion, nom: float, s: float) -> Dispersion:
+    """Dispersion ``d`` scaled by ``s`` about ``nom``: every location x ↦ nom + s (x − nom)
+    (uniform and truncation bounds, the normal's mean, a fixed value) and the normal's
+    std ↦ s std. At s = 1 it is ``d`` itself."""
+    if s == 1.0:
+        return d
+    at = lambda x: None if x is None else nom + s * (x - nom)  # noqa: E731
+    return dataclasses.replace(d, lo=at(d.lo), hi=at(d.hi), mean=at(d.mean), value=at(d.value),
+                               std=None if d.std is None else s * d.std)
+
+
+def apply_scale(study):
+    """``study`` with ``[dispersions] scale`` applied to every dispersion (the section keeps
+    ``scale``, so the scaled study's identity differs from the unscaled one's), every
+    scaled value checked as :func:`check_dispersions` checks it. A scale that lets a
+    value leave its physical range is refused naming ``dispersions.scale``, the
+    dispersion it breaks, and the largest scale that keeps every dispersion valid."""
+    disp = study.dispersions
+    s = disp.scale
+    if s == 1.0:
+        return study
+    new = _scaled_study(study, s)
+    try:
+        check_dispersions(new)
+    except StudyError as exc:
+        hi = _largest_scale(study, s)
+        raise StudyError(f"dispersions.scale = {s!r}: {exc}; the largest scale keeping every "
+                         f"dispersion valid is {hi:.6g}") from None
+    return new
+
+
+def _scaled_study(study, s: float):
+    disp = study.dispersions
+    items = {n: scaled(d, nominal(study, n), s) for n, d in disp.items()}
+    return dataclasses.replace(study, dispersions=dataclasses.replace(disp, **items))
+
+
+def _largest_scale(study, s_bad: float) -> float:
+    """Bisection for the largest scale in [0, s_bad) whose scaled study passes the checks
+    (the checks are monotone in the scale: the ranges grow with it)."""
+    def ok(s):
+        try:
+            check_dispersions(_scaled_study(study, s))
+            return True
+        except StudyError:
+            return False
+    lo, hi = 0.0, s_bad
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo
 
 
 def _physical_limits(study, name: str) -> list[tuple]:

@@ -28,6 +28,8 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Mapping
 
+import numpy as np
+
 from ..models.channels import rates_of, surfaces_of
 
 if TYPE_CHECKING:
@@ -141,3 +143,47 @@ def _le(v, bound):
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return None
     return bool(v <= bound)
+
+
+# ----------------------------------------------------------------------------- margin
+#: ``margin`` of a draw whose status is not ``ok`` (diverged, non-finite, never certified,
+#: a chunk that raised): it failed before any requirement could be measured, so it is
+#: below every measured margin. ``margin_requirement`` is then :data:`STATUS_REQUIREMENT`.
+NOT_OK_MARGIN = -math.inf
+STATUS_REQUIREMENT = "status"
+
+
+def margins(rows, study: Study) -> tuple:
+    """The robustness margin of every row of a draw table, and what attains it.
+
+    For requirement r (``metric ≤ bound``, :func:`requirements`) the normalised margin is
+    ``(bound_r − value_r) / bound_r``: 1 at a value of 0, 0 on the bound, negative past
+    it (−1: twice the bound). A draw's margin is the smallest over the study's
+    requirements,
+
+        margin = min_r (bound_r − value_r) / bound_r,
+
+    so ``margin ≥ 0`` exactly when the draw meets every requirement (every bound is
+    positive, and ``bound − value ≥ 0 ⇔ value ≤ bound`` holds in floating point too). A
+    draw whose status is not ``ok``, or with a required metric missing (NaN), gets
+    :data:`NOT_OK_MARGIN` (−inf): it fails, below every finite failure.
+
+    ``rows``: a DataFrame with ``status`` and every requirement's column. Returns
+    ``(margin (n,) float array, margin_requirement (n,) object array of names)``.
+    """
+    reqs = requirements(study)
+    for r in reqs:
+        if not r.bound > 0:
+            raise ValueError(f"requirement {r.name}: bound {r.bound!r} must be positive "
+                             "for a normalised margin")
+    n = len(rows)
+    ok = np.asarray(rows["status"] == "ok") if "status" in rows else np.ones(n, bool)
+    m = np.stack([(r.bound - np.asarray(rows[r.column], float)) / r.bound
+                  if r.column in rows else np.full(n, np.nan) for r in reqs], axis=1)
+    m = np.where(np.isnan(m), -np.inf, m)
+    which = np.argmin(m, axis=1)
+    margin = m[np.arange(n), which]
+    names = np.array([r.name for r in reqs], dtype=object)[which]
+    margin = np.where(ok, margin, NOT_OK_MARGIN)
+    names = np.where(ok, names, STATUS_REQUIREMENT)
+    return margin, names

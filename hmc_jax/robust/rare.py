@@ -1,0 +1,143 @@
+"""``hmc-jax rare STUDY``: the failure probability by subset simulation.
+
+Failure is ``margin < 0`` (a requirement broken, or a draw not ``ok``). Subset
+simulation (Au & Beck 2001, :func:`hmc_jax.robust.subset.subset_simulation`) writes
+p_f = P(m < 0) as a product of conditional probabilities of nested events
+{m < b_1} ⊃ {m < b_2} ⊃ … ⊃ {m < 0}, each ≈ p0, estimated by Markov chains in the
+standard normal space of the dispersions (:mod:`hmc_jax.robust.space`); every chain
+step is one batch of the engine (``p0 · N`` flights). Independent runs (seeds
+``seed, seed + 1, …``) are added until the pooled estimate's coefficient of variation
+is at most ``--target-cov`` or the budget is spent (:func:`hmc_jax.robust.subset.combine`);
+the manifest says which. Every evaluation is a row of ``draws.parquet`` (its
+parameters, standard normal coordinates ``z_NAME``, metrics, margin, ``run``,
+``level``, ``chain``), the failing ones are those with ``passed`` false.
+
+The rows are not a random sample of the dispersions (the chains concentrate near the
+failure domain): their pass rate is not a probability; the estimate is.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import CampaignError
+from ..study import load, read_text
+from . import output, subset
+from .evaluate import Evaluator
+from .space import Space
+
+DEFAULT_PER_LEVEL, DEFAULT_P0, DEFAULT_BUDGET = 500, 0.1, 100_000
+
+
+def check_arguments(study, target_cov, per_level, p0, budget, seed):
+    """The arguments with defaults, or CampaignError naming the flag."""
+    seed = study.campaign.seed if seed is None else seed
+    n = DEFAULT_PER_LEVEL if per_level is None else per_level
+    p0 = DEFAULT_P0 if p0 is None else p0
+    budget = DEFAULT_BUDGET if budget is None else budget
+    if isinstance(target_cov, bool) or not isinstance(target_cov, (int, float)) \
+            or not 0.0 < target_cov < 1.0 or math.isnan(target_cov):
+        raise CampaignError(f"--target-cov = {target_cov!r}: must be a number in (0, 1)")
+    if isinstance(p0, bool) or not isinstance(p0, (int, float)) or not 0.0 < p0 <= 0.5 \
+            or abs(1.0 / p0 - round(1.0 / p0)) > 1e-9:
+        raise CampaignError(f"--p0 = {p0!r}: must be 1/k for an integer k >= 2 "
+                            "(0.1, 0.2, 0.25, 0.5)")
+    if isinstance(n, bool) or not isinstance(n, int) or n < 2 or \
+            abs(n * p0 - round(n * p0)) > 1e-9 or round(n * p0) < 1:
+        raise CampaignError(f"--per-level = {n!r}: must be an integer with per-level × p0 "
+                            f"a whole number of chains (p0 = {p0:g}), e.g. "
+                            f"{max(round(1 / p0), 1) * 50}")
+    if isinstance(budget, bool) or not isinstance(budget, int) or budget < n:
+        raise CampaignError(f"--budget = {budget!r}: must be an integer of at least one "
+                            f"level, --per-level = {n} simulations")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 32:
+        raise CampaignError(f"--seed = {seed!r}: must be an integer in [0, 2**32)")
+    return float(target_cov), n, float(p0), budget, seed
+
+
+def _level_dict(lv) -> dict:
+    return {k: (float(v) if isinstance(v, (float, np.floating)) else v)
+            for k, v in asdict(lv).items()}
+
+
+def run_rare(study_path, out=None, *, target_cov: float = 0.2, per_level: int | None = None,
+             p0: float | None = None, budget: int | None = None, seed: int | None = None,
+             max_levels: int = 20, progress: bool = True) -> Path:
+    """Estimate p_f and write the folder (default ``runs/<name>-rare``); returns it."""
+    study_path = Path(study_path)
+    study = load(study_path)
+    text = read_text(study_path)
+    space = Space.of(study)
+    target_cov, n, p0, budget, seed = check_arguments(study, target_cov, per_level, p0,
+                                                      budget, seed)
+    out = output.check_out(Path(out) if out is not None
+                           else Path("runs") / f"{study.study.name}-rare")
+    chains = int(round(n * p0))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(unit="sim", file=sys.stderr, desc=f"{study.study.name} subset simulation")
+    ev = Evaluator(study, seed, chains, progress=bar)
+    t0 = time.perf_counter()
+    runs, frames = [], []
+    while True:
+        left = budget - ev.count
+        if left < n:
+            break
+        calls: list[pd.DataFrame] = []
+
+        def g(z):
+            rows = ev(space.from_normal(z))
+            for j, name in enumerate(space.names):
+                rows[f"z_{name}"] = np.asarray(z)[:, j]
+            calls.append(rows)
+            return rows["margin"].to_numpy(float)
+
+        res = subset.subset_simulation(g, space.d, n_per_level=n, p0=p0,
+                                       seed=seed + len(runs), max_levels=max_levels,
+                                       budget=left)
+        rows = pd.concat(calls, ignore_index=True)
+        if len(rows) != res.evaluations or not np.array_equal(
+                rows[[f"z_{m}" for m in space.names]].to_numpy(), res.z):
+            raise RuntimeError("subset simulation: rows and evaluations disagree")  # a bug
+        rows.insert(2, "run", len(runs))
+        rows.insert(3, "level", res.level)
+        rows.insert(4, "chain", res.chain)
+        frames.append(rows)
+        runs.append(res)
+        pooled = subset.combine([r for r in runs if r.converged]) if any(
+            r.converged for r in runs) else (math.nan, math.inf, (math.nan, math.nan))
+        if pooled[1] <= target_cov:
+            break
+        if not res.converged:
+            break  # a run that could not reach the failure domain: more runs won't either
+    if bar is not None:
+        bar.close()
+    if not runs:
+        raise CampaignError(f"--budget = {budget!r}: too small for one level")  # unreachable
+    rows = pd.concat(frames, ignore_index=True)
+    done = [r for r in runs if r.converged]
+    p, cov, ci = subset.combine(done) if done else (math.nan, math.inf, (math.nan, math.nan))
+    manifest = {
+        "identity": output.identity("rare", study, len(rows), seed, chains),
+        "study_file": str(study_path),
+        "rare": {"method": "subset simulation (Au & Beck 2001), modified Metropolis",
+                 "probability": p, "cov": cov, "interval": list(ci), "confidence": 0.95,
+                 "target_cov": target_cov, "reached_target": bool(cov <= target_cov),
+                 "per_level": n, "p0": p0, "budget": budget, "evaluations": len(rows),
+                 "failing": int((~rows["passed"]).sum()), "space": list(space.names),
+                 "seconds": time.perf_counter() - t0,
+                 "runs": [{"seed": seed + k, "probability": r.probability, "cov": r.cov,
+                           "interval": list(r.interval), "evaluations": r.evaluations,
+                           "converged": r.converged, "stopped": r.stopped,
+                           "levels": [_level_dict(lv) for lv in r.levels]}
+                          for k, r in enumerate(runs)]},
+    }
+    output.write(out, text, manifest, {"draws.parquet": rows})
+    return out
