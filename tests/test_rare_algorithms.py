@@ -12,18 +12,27 @@ g(u) = β - Σ u_i / √d with u ~ N(0, I_d). Σ u_i / √d ~ N(0, 1), so
 p_f = P(g < 0) = Φ(-β) exactly: 1.350e-3 at β = 3, 3.398e-6 at β = 4.5. Second
 implementation: OpenTURNS ``SubsetSampling`` on the same problems.
 """
+import math
+
 import numpy as np
 import pytest
+from scipy.stats import norm
 
 from hmc_jax.robust.cmaes import minimize
+from hmc_jax.robust.subset import combine, subset_simulation
 
 C = np.array([-0.3, 0.2, 0.5, 0.7, 1.4])
 X_STAR = np.clip(C, 0.0, 1.0)
 F_STAR = 0.25
+D = 10
 
 
 def quadratic(x, generation):
     return np.sum((x - C) ** 2, axis=1)
+
+
+def linear(beta):
+    return lambda u: beta - u.sum(axis=1) / math.sqrt(u.shape[1])
 
 
 # --- CMA-ES --------------------------------------------------------------------------
@@ -119,3 +128,129 @@ def test_cmaes_refuses_bad_input(kwargs, field):
                  **box)
     if field == "budget":
         assert "9" in str(err.value) and ">= 10" in str(err.value)
+
+
+# --- subset simulation ----------------------------------------------------------------
+
+@pytest.mark.parametrize("beta, levels", [(3.0, 4), (4.5, 6)])
+def test_subset_linear_limit_state_matches_phi_minus_beta(beta, levels):
+    r = subset_simulation(linear(beta), D, n_per_level=1000, p0=0.1, seed=0)
+    truth = norm.cdf(-beta)
+    assert r.converged and r.stopped == "threshold"
+    assert r.evaluations < 10_000
+    assert r.evaluations == r.z.shape[0] == sum(lv.evaluations for lv in r.levels)
+    assert len(r.levels) <= levels
+    assert 0.05 < r.cov < 1.0
+    assert abs(r.probability - truth) < 3 * r.cov * r.probability
+    assert r.interval[0] < r.probability < r.interval[1]
+    assert r.levels[-1].threshold == 0.0
+    np.testing.assert_allclose(r.probability, np.prod([lv.probability for lv in r.levels]))
+    # the recorded g is g at the recorded z; chains' calls are at most Nc points
+    np.testing.assert_array_equal(r.g, linear(beta)(r.z))
+    assert np.bincount(r.batch)[1:].max() <= 100 and np.all(np.diff(r.batch) >= 0)
+    assert np.all(r.chain[r.level == 0] == -1) and np.all(r.chain[r.level > 0] >= 0)
+
+
+def test_subset_reported_cov_matches_the_spread_of_independent_runs():
+    """20 runs at β = 3, N = 500: the empirical CoV of the estimates is within a factor
+    2 of the mean reported CoV (the reported one ignores the correlation between levels
+    and is expected on the low side)."""
+    runs = [subset_simulation(linear(3.0), D, n_per_level=500, seed=100 + s)
+            for s in range(20)]
+    p = np.array([r.probability for r in runs])
+    empirical = p.std(ddof=1) / p.mean()
+    reported = np.mean([r.cov for r in runs])
+    assert 0.5 < empirical / reported < 2.0
+    mean, cov, _ = combine(runs)
+    assert abs(mean - norm.cdf(-3.0)) < 3 * cov * mean
+
+
+def test_subset_is_reproducible():
+    a = subset_simulation(linear(3.0), D, n_per_level=200, seed=5)
+    b = subset_simulation(linear(3.0), D, n_per_level=200, seed=5)
+    np.testing.assert_array_equal(a.z, b.z)
+    assert a.probability == b.probability
+
+
+@pytest.mark.parametrize("beta", [3.0, 4.5])
+def test_subset_agrees_with_openturns(beta):
+    ot = pytest.importorskip("openturns")
+    calls = []
+
+    def sample(x):
+        x = np.asarray(x)
+        calls.append(len(x))
+        return linear(beta)(x)[:, None]
+
+    ot.RandomGenerator.SetSeed(1)
+    event = ot.ThresholdEvent(
+        ot.CompositeRandomVector(ot.PythonFunction(D, 1, func_sample=sample),
+                                 ot.RandomVector(ot.Normal(D))), ot.Less(), 0.0)
+    algo = ot.SubsetSampling(event)
+    algo.setMaximumOuterSampling(1)
+    algo.setBlockSize(1000)
+    algo.setConditionalProbability(0.1)
+    algo.run()
+    result = algo.getResult()
+    p_ot, cov_ot = result.getProbabilityEstimate(), result.getCoefficientOfVariation()
+    ours = subset_simulation(linear(beta), D, n_per_level=1000, p0=0.1, seed=0)
+    assert sum(calls) < 10_000
+    sd = math.hypot(cov_ot * p_ot, ours.cov * ours.probability)
+    assert abs(p_ot - ours.probability) < 3 * sd
+
+
+def test_subset_minus_inf_plateau_terminates_with_the_right_probability():
+    """g = -inf where u_0 > 2, else 3 - u_0 (d = 2). g < 0 exactly where u_0 > 2 (the
+    region 3 - u_0 < 0 is u_0 > 3, inside it): p_f = Φ(-2) = 0.02275. Once more than p0
+    of a level sits on the plateau, its p0-quantile is -inf and that level is the last."""
+    g = lambda u: np.where(u[:, 0] > 2.0, -np.inf, 3.0 - u[:, 0])
+    r = subset_simulation(g, 2, n_per_level=1000, seed=1)
+    assert r.converged and np.isneginf(r.g).any()
+    assert r.levels[-1].probability > 0.1  # more than p0 on the plateau: quantile -inf
+    assert abs(r.probability - norm.cdf(-2.0)) < 3 * r.cov * r.probability
+
+
+def test_subset_stops_on_a_plateau_it_cannot_get_below():
+    """g = max(1, 3 - u_0): never fails, g = 1 on u_0 ≥ 2 (probability Φ(-2)). The
+    thresholds reach 1 and stay there; the run stops with P(g ≤ 1) ≈ Φ(-2) ≥ p_f = 0."""
+    r = subset_simulation(lambda u: np.maximum(1.0, 3.0 - u[:, 0]), 2, seed=2)
+    assert r.stopped == "stalled" and not r.converged
+    assert r.levels[-1].threshold == 1.0
+    assert abs(r.probability - norm.cdf(-2.0)) < 3 * r.cov * r.probability
+
+
+def test_subset_nan_is_not_a_failure():
+    g = lambda u: np.where(u[:, 0] > 1.0, np.nan, 2.0 - u[:, 1])  # nan: u_0 > 1
+    r = subset_simulation(g, 2, n_per_level=1000, seed=3)
+    truth = norm.cdf(-2.0) * norm.cdf(1.0)
+    assert abs(r.probability - truth) < 3 * r.cov * r.probability
+
+
+def test_subset_budget_stops_before_a_level_that_would_exceed_it():
+    r = subset_simulation(linear(4.5), D, n_per_level=1000, seed=0, budget=2500)
+    assert r.stopped == "budget" and not r.converged
+    assert 1800 < r.evaluations <= 1900 and len(r.levels) == 2
+    assert r.probability > norm.cdf(-4.5)  # an estimate of P(g ≤ b_1), an upper bound
+    with pytest.raises(ValueError, match="converged"):
+        combine([r])
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    (dict(n_per_level=1005), "n_per_level"),
+    (dict(p0=0.3), "p0"),
+    (dict(budget=10), "budget"),
+    (dict(proposal_scale=0.0), "proposal_scale"),
+])
+def test_subset_refuses_bad_input(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        subset_simulation(linear(3.0), D, **kwargs)
+
+
+def test_combine_of_k_equal_runs_divides_the_cov_by_sqrt_k():
+    r = subset_simulation(linear(3.0), D, n_per_level=200, seed=0)
+    for k in (1, 4, 9):
+        mean, cov, (lo, hi) = combine([r] * k)
+        assert mean == pytest.approx(r.probability)
+        assert cov == pytest.approx(r.cov / math.sqrt(k))
+        half = 1.959963984540054 * math.sqrt(math.log1p(cov ** 2))
+        assert (lo, hi) == pytest.approx((mean * math.exp(-half), mean * math.exp(half)))
