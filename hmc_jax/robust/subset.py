@@ -35,9 +35,9 @@ Coefficient of variation (§5): the factor P_j estimated at level j has
 
 with I_l the indicator of the level's event along a chain of Ns = 1/p0 states
 (γ_0 = 0: level 0 samples are independent). The levels are treated as uncorrelated,
-δ² ≈ Σ_j δ_j²; Au & Beck show this is exact when the levels' estimates are independent
-and otherwise a lower bound on the true δ² (the sum of the δ_i δ_j cross terms is the
-upper bound), so the reported CoV tends to be optimistic. The 95 % interval is
+δ² ≈ Σ_j δ_j². The levels' estimates are in fact positively correlated (each level's
+chains start from the previous level's samples), so this tends to be optimistic; with
+fully correlated levels δ would be Σ_j δ_j, the bound Au & Beck give. The 95 % interval is
 lognormal: p·exp(±1.96 √ln(1 + δ²)), which stays positive and is asymmetric for the
 large δ of small probabilities.
 
