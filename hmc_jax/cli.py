@@ -1,4 +1,4 @@
-"""Command line: ``hmc-jax run | campaign | report | replay | compare | keys``.
+"""Command line: ``hmc-jax run | campaign | search | rare | margin | report | replay | compare | keys``.
 
 Exit codes: 0 success; 2 bad input: a study key, an argument, an unusable ``--out``, a
 damaged or changed input file (one line naming it and what is allowed; nothing is
@@ -140,6 +140,74 @@ def _cmd_compare(args) -> int:
     return 0
 
 
+def _margin(v) -> str:
+    """A margin from a manifest (JSON has no -inf: a not-ok draw's margin is null)."""
+    return "-inf" if v is None else f"{v:.4g}"
+
+
+def _cmd_search(args) -> int:
+    import json as _json
+
+    from .robust.search import run_search
+    interrupt.set_message(lambda signum: "the search was not written (a search does not "
+                                         "resume; rerun the command)",
+                          after_progress_bar=not args.quiet)
+    out = run_search(args.study, args.out, budget=args.budget, population=args.population,
+                     seed=args.seed, stop_at_failure=args.stop_at_failure,
+                     baseline=not args.no_baseline, progress=not args.quiet)
+    m = _json.loads((out / "manifest.json").read_text())
+    s, b = m["search"], m["baseline"]
+    print(f"{out}: {s['evaluations']} simulations in {s['generations']} generations "
+          f"({s['stopped']}); worst margin {_margin(s['best']['margin'])} "
+          f"({s['best']['requirement']}) at draw {s['best']['draw']}; "
+          f"{s['failures']} failing" + (f"; plain Monte Carlo with as many simulations: worst "
+                                        f"margin {_margin(b['best']['margin'])}, {b['failures']} "
+                                        "failing" if b else "")
+          + f"; replay the worst: hmc-jax replay {out} --draw {s['best']['draw']}",
+          file=sys.stderr)
+    return 0
+
+
+def _cmd_rare(args) -> int:
+    import json as _json
+
+    from .robust.rare import run_rare
+    interrupt.set_message(lambda signum: "the subset simulation was not written (it does "
+                                         "not resume; rerun the command)",
+                          after_progress_bar=not args.quiet)
+    out = run_rare(args.study, args.out, target_cov=args.target_cov, per_level=args.per_level,
+                   p0=args.p0, budget=args.budget, seed=args.seed, progress=not args.quiet)
+    r = _json.loads((out / "manifest.json").read_text())["rare"]
+    p, ci = r["probability"], r["interval"]
+    fmt = lambda v: "n/a" if v is None else f"{v:.3g}"  # noqa: E731
+    print(f"{out}: failure probability {fmt(p)} (CoV {fmt(r['cov'])}, 95 % interval "
+          f"[{fmt(ci[0])}, {fmt(ci[1])}]) from {len(r['runs'])} subset simulation run(s), "
+          f"{r['evaluations']} simulations, {r['failing']} failing samples"
+          + ("" if r["reached_target"] else
+             f"; the target CoV {r['target_cov']:g} was NOT reached within the budget"),
+          file=sys.stderr)
+    return 0
+
+
+def _cmd_margin(args) -> int:
+    import json as _json
+
+    from .robust.margin import MARGIN_FILE, run_margin
+    interrupt.set_message(lambda signum: "finished scales are kept; the same command "
+                                         "resumes", after_progress_bar=not args.quiet)
+    out = run_margin(args.study, args.out, scales=args.scales, draws=args.draws,
+                     budget=args.budget, population=args.population, seed=args.seed,
+                     progress=not args.quiet)
+    m = _json.loads((out / MARGIN_FILE).read_text())
+    for r in m["scales"]:
+        print(f"  scale {r['scale']:<6g} pass rate {r['pass_rate']:.3f} "
+              f"[{r['ci_low']:.3f}, {r['ci_high']:.3f}] ({r['mc_draws']} draws)  "
+              f"worst margin found {_margin(r['search_worst_margin'])} "
+              f"({r['search_worst_requirement']})", file=sys.stderr)
+    print(f"{out}: {m['headline']['text']}", file=sys.stderr)
+    return 0
+
+
 def _cmd_keys(args) -> int:
     from .study import describe
     print(describe())
@@ -181,6 +249,49 @@ def main(argv=None) -> int:
                    "compilation cache folder (new workers and reruns load instead of compiling)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(fn=_cmd_campaign)
+    se = sub.add_parser("search", help="worst case of a study's dispersions (CMA-ES on the "
+                        "margin)")
+    se.add_argument("study", help="study TOML file with random [dispersions]")
+    se.add_argument("--budget", type=int, required=True, help="simulations (whole "
+                    "generations of --population)")
+    se.add_argument("--population", type=int, default=None, help="CMA-ES population = "
+                    "engine batch (default: min(campaign.chunk, 32))")
+    se.add_argument("--seed", type=int, default=None, help="default: the study's campaign seed")
+    se.add_argument("--stop-at-failure", action="store_true", help="stop after the first "
+                    "generation holding a failure")
+    se.add_argument("--no-baseline", action="store_true", help="skip the plain Monte Carlo "
+                    "baseline (as many simulations as the search used)")
+    se.add_argument("--out", default=None, help="folder (default runs/<study name>-search)")
+    se.add_argument("--quiet", action="store_true", help="no progress bar")
+    se.set_defaults(fn=_cmd_search)
+    ra = sub.add_parser("rare", help="failure probability by subset simulation")
+    ra.add_argument("study", help="study TOML file with random [dispersions]")
+    ra.add_argument("--target-cov", type=float, default=0.2, help="independent runs are "
+                    "pooled until the estimate's coefficient of variation is at most this "
+                    "(default 0.2)")
+    ra.add_argument("--per-level", type=int, default=None, help="samples per level N "
+                    "(default 500)")
+    ra.add_argument("--p0", type=float, default=None, help="conditional probability of a "
+                    "level (default 0.1)")
+    ra.add_argument("--budget", type=int, default=None, help="most simulations (default 100000)")
+    ra.add_argument("--seed", type=int, default=None, help="default: the study's campaign seed")
+    ra.add_argument("--out", default=None, help="folder (default runs/<study name>-rare)")
+    ra.add_argument("--quiet", action="store_true", help="no progress bar")
+    ra.set_defaults(fn=_cmd_rare)
+    mg = sub.add_parser("margin", help="pass rate and worst margin against a scale of the "
+                        "dispersions: the robustness margin")
+    mg.add_argument("study", help="study TOML file with random [dispersions]")
+    mg.add_argument("--scales", default="1,1.5,2,3,4", help="increasing positive scales "
+                    "(default 1,1.5,2,3,4)")
+    mg.add_argument("--draws", type=int, default=None, help="Monte Carlo draws per scale "
+                    "(default 200)")
+    mg.add_argument("--budget", type=int, default=None, help="search simulations per scale "
+                    "(default 256)")
+    mg.add_argument("--population", type=int, default=None, help="CMA-ES population")
+    mg.add_argument("--seed", type=int, default=None, help="default: the study's campaign seed")
+    mg.add_argument("--out", default=None, help="folder (default runs/<study name>-margin)")
+    mg.add_argument("--quiet", action="store_true", help="no progress bars")
+    mg.set_defaults(fn=_cmd_margin)
     rp = sub.add_parser("replay", help="rerun one draw of a campaign from its folder")
     rp.add_argument("dir", help="campaign folder (from hmc-jax campaign)")
     rp.add_argument("--draw", type=int, required=True, help="draw index")

@@ -1,7 +1,8 @@
 """``hmc-jax replay DIR --draw I``: rerun one draw of a campaign from its folder alone.
 
 The draw's inputs come from the folder's ``study.toml``, its seed and its index (every
-draw derives from those alone, docs/dispersions.md); it runs at the batch size and
+draw derives from those alone, docs/dispersions.md; in a search or subset-simulation
+folder, whose values an algorithm chose, they are the row's stored values); it runs at the batch size and
 position it had in its chunk (``batch_size``, ``batch_index`` columns), so the engine
 runs the same compiled arithmetic on it and its row is reproduced exactly (compared to
 1e-9 below). ``--alone`` runs it as a batch of one instead: faster, agreeing to about
@@ -49,7 +50,12 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
                         "--out (default DIR/replay/draw-I)", REPLAY_FILES)
     stored = df.loc[df["draw"] == int(draw)].iloc[0]
     seed = int(stored["seed"])
-    table = sample(study, range(n), seed=seed, total=n)
+    if manifest["identity"].get("kind") in ("search", "rare"):
+        # an algorithm chose the values: they are the row's (stored exactly, float64)
+        names = list(study.dispersions.names())
+        table = df[["draw"] + names].sort_values("draw", ignore_index=True)
+    else:
+        table = sample(study, range(n), seed=seed, total=n)
     size, index = 1, 0
     if not alone and "batch_size" in df.columns:
         size, index = int(stored["batch_size"]), int(stored["batch_index"])
