@@ -32,16 +32,20 @@ import pandas as pd  # noqa: E402
 
 from . import statistics as analysis  # noqa: E402
 from .plots import axis_limits, off_scale_note  # noqa: E402
+from . import robust_report  # noqa: E402
 from .tables import (check_metric_columns, html_table,  # noqa: E402
                      markdown_table)
 from ..errors import AnalysisError  # noqa: E402
 from ..files import check_replaceable, replace_folder, write_json, write_text  # noqa: E402
+from ..campaign.folder import read_parquet  # noqa: E402
 from ..study.requirements import requirements  # noqa: E402
 
 #: Envelopes against time: the median and two central bands (%), with their shading.
 ENVELOPE = (50.0, ((90.0, 0.35), (99.73, 0.15)))
 #: the files of a report folder (an existing folder holding only these may be replaced)
 REPORT_FILES = ("report.html", "report.md", "summary.json")
+#: figures placed right after the verdict, before the tables
+LEAD_FIGURES = ("requirement_shares", "search", "levels")
 
 
 class Figure(NamedTuple):
@@ -243,9 +247,12 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     """Write ``report.html``, ``report.md`` and ``summary.json`` into the folder ``out``
     (default ``folder/report``), all at once; return their paths."""
     folder = Path(folder)
+    if (folder / "margin.json").is_file() and not (folder / "manifest.json").exists():
+        return write_margin_report(folder, out)
     out = check_replaceable(out if out is not None else folder / "report",
                     "--out" if out is not None else "--out (default DIR/report)", REPORT_FILES)
     df, study, manifest = analysis.load_campaign(folder)
+    kind = manifest["identity"].get("kind", "campaign")
     if not len(df):
         raise AnalysisError(f"campaign folder {str(folder)!r}: draws.parquet has no rows; "
                             "a report needs at least one draw")
@@ -262,6 +269,8 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
                  .iloc[0]["requirement"] if len(per) else None)
     reqs = {r.name: r for r in requirements(study)}
     figs: dict[str, Figure | None] = {}
+    figs["requirement_shares"] = Figure(*robust_report.fig_requirement_shares(df, study))
+    lead, extra_sections = _method_part(kind, folder, df, manifest, figs)
     figs.update(fig_distributions(df, study))
     if len(sens):
         figs["sensitivity_failure"] = _figure(
@@ -300,6 +309,10 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
                 f"requirement: pass rate {all_row['pass_rate']:.3f}, 95 % interval "
                 f"[{all_row['ci_low']:.3f}, {all_row['ci_high']:.3f}]; failure probability "
                 f"≤ {all_row['failure_upper_bound']:.3g} (one-sided 95 %).")
+    if lead:
+        verdict = (f"{lead} The {len(df)} evaluations are not a random sample of the "
+                   "dispersions, so their pass rates below are not probabilities: "
+                   + verdict.replace("draws met", "evaluations met"))
     if len(df) == 1:
         verdict += (" One draw only: the rates and intervals are those of a single trial, "
                     "no sensitivity or tolerance bound can be estimated.")
@@ -349,7 +362,7 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     if not trajs:
         notes.append("No trajectories stored: rerun the campaign command with "
                      "--trajectories I,J,... for the envelopes against time.")
-    sections = [
+    sections = extra_sections + [
         ("Status of the draws", status), ("Requirements", req_show),
         ("Percentiles and 95 % upper tolerance bounds", pct),
         ("LMI health (shares of channel-steps)", health),
@@ -365,14 +378,19 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     body = [f"<h1>Robustness report: {html.escape(study.study.name)}</h1>",
             f"<p class='verdict'><b>{html.escape(verdict)}</b></p>",
             "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>"]
+    def figure_html(name, f):
+        cap = html.escape(f.caption, quote=True)
+        return (f"<figure id='{name}'><img alt=\"{cap}\" src='data:image/png;base64,{f.png}'/>"
+                f"<figcaption>{cap}</figcaption></figure>")
+
+    # the report opens with every draw against every requirement (and a search's or a
+    # subset simulation's own figure); the other figures follow the tables
+    body += [figure_html(n, f) for n, f in figs.items() if n in LEAD_FIGURES]
     for title, tab in sections:
         body += [f"<h2>{html.escape(title)}</h2>",
                  f"<div class='wide'>{html_table(tab)}</div>" if len(tab) else "<p>(none)</p>"]
     body.append("<h2>Figures</h2>")
-    for name, f in figs.items():
-        cap = html.escape(f.caption, quote=True)
-        body.append(f"<figure id='{name}'><img alt=\"{cap}\" src='data:image/png;base64,{f.png}'/>"
-                    f"<figcaption>{cap}</figcaption></figure>")
+    body += [figure_html(n, f) for n, f in figs.items() if n not in LEAD_FIGURES]
     css = ("body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:"
            "collapse;font-size:12px}td,th{border:1px solid #ccc;padding:2px 6px}"
            ".verdict{font-size:15px}img{max-width:100%}figure{margin:1.5em 0}"
@@ -391,6 +409,89 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
         write_json(tmp / "summary.json", summ)
 
     replace_folder(out, fill)  # the report folder appears whole, or not at all
+    return {"html": out / "report.html", "md": out / "report.md", "json": out / "summary.json"}
+
+
+def _method_part(kind, folder, df, manifest, figs):
+    """The lead sentence, figures and tables of a search or subset-simulation folder."""
+    fmt = lambda v: "−inf" if v is None else f"{v:.4g}"  # noqa: E731  (JSON null = −inf)
+    if kind == "search":
+        s, b = manifest["search"], manifest.get("baseline")
+        base = (read_parquet(folder / "baseline.parquet", error=AnalysisError)
+                if b else None)
+        figs["search"] = Figure(*robust_report.fig_search(df, base))
+        first = s["first_failure_after"]
+        lead = (f"Worst-case search (CMA-ES, population {s['population']}): {s['evaluations']} "
+                f"simulations in {s['generations']} generations ({s['stopped']}); worst margin "
+                f"{fmt(s['best']['margin'])} ({s['best']['requirement']}) at draw "
+                f"{s['best']['draw']} (hmc-jax replay {folder} --draw {s['best']['draw']}); "
+                + (f"first failure after {first} simulations." if first else
+                   "no failure found within the budget."))
+        if b:
+            bf = b["first_failure_after"]
+            lead += (f" Plain Monte Carlo with the same {b['draws']} simulations: worst margin "
+                     f"{fmt(b['best']['margin'])}, "
+                     + (f"first failure after {bf}." if bf else "no failure."))
+        return lead, []
+    if kind == "rare":
+        r = manifest["rare"]
+        ci = r["interval"]
+        lead = (f"Subset simulation (Au & Beck 2001): failure probability {fmt(r['probability'])}"
+                f", coefficient of variation {fmt(r['cov'])}, 95 % interval [{fmt(ci[0])}, "
+                f"{fmt(ci[1])}], from {len(r['runs'])} independent run(s) of {r['per_level']} "
+                f"samples per level (p0 = {r['p0']:g}), {r['evaluations']} simulations, "
+                f"{r['failing']} failing samples"
+                + (". " if r["reached_target"] else
+                   f"; the target CoV {r['target_cov']:g} was NOT reached. "))
+        figs["levels"] = Figure(*robust_report.fig_levels(df, r["runs"][0]["levels"]))
+        levels = pd.DataFrame([{"run": k, "level": j, **lv} for k, run in enumerate(r["runs"])
+                               for j, lv in enumerate(run["levels"])])
+        runs = pd.DataFrame([{k: v for k, v in run.items() if k != "levels"}
+                             for run in r["runs"]])
+        fails = df.loc[~df["passed"].astype(bool)].sort_values("margin").head(20)
+        show = [c for c in ["draw", "run", "level", "margin", "margin_requirement", "status"]
+                + list(manifest["rare"]["space"]) if c in fails.columns]
+        return lead, [("Subset simulation runs", runs), ("Levels", levels),
+                      ("Failing samples (lowest margin first, at most 20)", fails[show])]
+    return "", []
+
+
+def write_margin_report(folder: Path, out=None) -> dict[str, Path]:
+    """The report of an ``hmc-jax margin`` folder: headline, table, figure."""
+    import json
+    out = check_replaceable(out if out is not None else folder / "report",
+                            "--out" if out is not None else "--out (default DIR/report)",
+                            REPORT_FILES)
+    try:
+        m = json.loads((folder / "margin.json").read_text(encoding="utf-8"))
+        rows = m["scales"]
+        headline = m["headline"]["text"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise AnalysisError(f"{str(folder / 'margin.json')!r}: not a margin summary "
+                            f"({type(exc).__name__}: {exc})") from None
+    png, cap = robust_report.fig_margin_scale(rows)
+    tab = pd.DataFrame(rows)
+    title = f"Robustness margin: {m.get('study')}"
+    md = [f"# {title}", "", f"**{headline}**", "", markdown_table(tab), "", f"- {cap}", ""]
+    cap_e = html.escape(cap, quote=True)
+    page = ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>"
+            f"{html.escape(title)}</title><style>body{{font-family:sans-serif;max-width:1100px;"
+            "margin:auto}table{border-collapse:collapse;font-size:12px}td,th{border:1px solid "
+            "#ccc;padding:2px 6px}img{max-width:100%}</style></head><body>"
+            f"<h1>{html.escape(title)}</h1><p><b>{html.escape(headline)}</b></p>"
+            f"<p>Command: <code>{html.escape(str(m.get('command')))}</code>. Each scale's "
+            "campaign and search are ordinary folders (scale-S/mc, scale-S/search) with "
+            f"their own reports.</p><div>{html_table(tab)}</div><figure><img alt=\"{cap_e}\" "
+            f"src='data:image/png;base64,{png}'/><figcaption>{cap_e}</figcaption></figure>"
+            "</body></html>")
+    summ = {"headline": m["headline"], "scales": rows, "figures": ["margin_scale"]}
+
+    def fill(tmp: Path):
+        write_text(tmp / "report.html", page)
+        write_text(tmp / "report.md", "\n".join(md))
+        write_json(tmp / "summary.json", summ)
+
+    replace_folder(out, fill)
     return {"html": out / "report.html", "md": out / "report.md", "json": out / "summary.json"}
 
 

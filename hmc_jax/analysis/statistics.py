@@ -37,7 +37,7 @@ from ..errors import AnalysisError  # noqa: F401  (raised here; importable from 
 from ..models.channels import MODEL_PARAMS
 from ..campaign.folder import read_complete
 from ..study import Study
-from ..study.requirements import Requirement, requirements
+from ..study.requirements import Requirement, margins, requirements
 
 CONFIDENCE = 0.95
 PERCENTILES = (50.0, 90.0, 99.0, 99.73)
@@ -57,6 +57,8 @@ def load_campaign(folder: str | Path) -> tuple[pd.DataFrame, Study, dict]:
     """
     df, study, manifest = read_complete(folder, error=AnalysisError)
     check_table(df, manifest["identity"].get("draws"))
+    if "margin" not in df.columns:  # a folder written before the margin column existed
+        df["margin"], df["margin_requirement"] = margins(df, study)
     return df, study, manifest
 
 

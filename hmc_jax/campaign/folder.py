@@ -76,8 +76,14 @@ def trajectory_path(out: Path, i: int) -> Path:
 
 
 def study_digest(study: Study) -> str:
-    """SHA-256 of the parsed study (so comments and key order do not change it)."""
-    blob = json.dumps(dataclasses.asdict(study), sort_keys=True, default=str)
+    """SHA-256 of the parsed study (so comments and key order do not change it).
+
+    ``dispersions.scale`` is left out at its default 1 (where it changes nothing), so
+    folders written before the key existed keep their identity."""
+    tree = dataclasses.asdict(study)
+    if tree["dispersions"].get("scale") == 1.0:
+        del tree["dispersions"]["scale"]
+    blob = json.dumps(tree, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 

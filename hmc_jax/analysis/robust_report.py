@@ -1,0 +1,163 @@
+"""Report pieces of the robustness questions: every draw against every requirement, a
+search's margin against simulations, a subset simulation's levels, and the margin
+against scale of ``hmc-jax margin``.
+
+Figures return base64 PNG (:func:`hmc_jax.analysis.report._png` style); a margin of −inf
+(a draw that is not ``ok``) is drawn at the bottom of its axis, marked and counted in
+the caption, never dropped.
+"""
+from __future__ import annotations
+
+import base64
+import io
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from ..study.requirements import requirements  # noqa: E402
+
+#: the share-of-bound axis of the requirement figure (log): values beyond are drawn at its ends
+SHARE_RANGE = (1e-3, 1e2)
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def fig_requirement_shares(df: pd.DataFrame, study) -> tuple[str, str]:
+    """One row per requirement: each draw's value / bound (log axis), failures red, the
+    line at 1. Returns ``(png, caption)``."""
+    reqs = [r for r in requirements(study) if r.column in df.columns]
+    ok = (df["status"] == "ok").to_numpy()
+    rng = np.random.default_rng(0)  # jitter only: the same figure every time
+    lo, hi = SHARE_RANGE
+    fig, ax = plt.subplots(figsize=(9, 0.45 * len(reqs) + 1.4))
+    off = 0
+    for i, r in enumerate(reqs):
+        share = df[r.column].to_numpy(float) / r.bound
+        bad = ~ok | ~(share <= 1.0)
+        shown = np.where(np.isfinite(share), np.clip(share, lo, hi), hi)
+        off += int(np.sum(~np.isfinite(share) | (share > hi) | (share < lo)))
+        y = i + rng.uniform(-0.3, 0.3, len(share))
+        ax.scatter(shown[~bad], y[~bad], s=6, color="C0", alpha=0.6, lw=0)
+        ax.scatter(shown[bad], y[bad], s=14, color="red", marker="x", lw=0.8)
+    ax.axvline(1.0, color="k", lw=1)
+    ax.set_xscale("log")
+    ax.set_xlim(lo / 1.5, hi * 1.5)
+    ax.set_yticks(range(len(reqs)), [f"{r.name}  ({r.text})" for r in reqs], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("value / bound (log scale; 1 = on the bound, right of it = broken)")
+    fig.tight_layout()
+    n_bad = int((~(df["margin"].to_numpy(float) >= 0)).sum()) if "margin" in df else None
+    cap = (f"Every one of the {len(df)} draws against every requirement: a point per draw "
+           "and requirement at its metric as a share of the bound (jittered vertically); red "
+           "crosses fail (beyond the bound, or a draw whose status is not ok); the line at 1 "
+           f"is the bound. {n_bad if n_bad is not None else '?'} draws fail at least one "
+           f"requirement. Values outside [{lo:g}, {hi:g}] × bound, and missing values of "
+           f"draws that are not ok, are drawn at the axis ends ({off} points).")
+    return _png(fig), cap
+
+
+def _floor(*arrays) -> float:
+    """Where −inf margins are drawn: below every finite margin shown."""
+    fin = np.concatenate([a[np.isfinite(a)] for a in arrays if len(a)] or [np.zeros(1)])
+    lo = min(float(fin.min()) if len(fin) else 0.0, -0.1)
+    return lo - 0.1 * max(1.0, float(np.ptp(fin)) if len(fin) else 1.0)
+
+
+def fig_search(rows: pd.DataFrame, base: pd.DataFrame | None) -> tuple[str, str]:
+    """Margin of every search evaluation against simulations used, its running minimum,
+    and the running minimum of plain Monte Carlo with the same simulations."""
+    m = rows["margin"].to_numpy(float)
+    b = base["margin"].to_numpy(float) if base is not None else np.zeros(0)
+    floor = _floor(m, b)
+    k = np.arange(1, len(m) + 1)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.scatter(k, np.where(np.isfinite(m), m, floor), s=7, color="0.6", lw=0,
+               label="search evaluation")
+    ax.step(k, np.maximum(np.minimum.accumulate(m), floor), where="post", color="C0", lw=2,
+            label="search: worst so far")
+    if len(b):
+        kb = np.arange(1, len(b) + 1)
+        ax.step(kb, np.maximum(np.minimum.accumulate(b), floor), where="post", color="C1",
+                lw=2, label="plain Monte Carlo: worst so far")
+    ax.axhline(0.0, color="r", ls="--", lw=1, label="margin 0 (a requirement on its bound)")
+    ax.axhline(floor, color="k", ls=":", lw=0.8)
+    ax.set_xlabel("simulations used")
+    ax.set_ylabel("margin  min_r (bound − value)/bound")
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    n_inf = int(np.sum(~np.isfinite(m))) + int(np.sum(~np.isfinite(b)))
+    cap = ("Margin (smallest normalised requirement margin; negative = failed) of every "
+           "search evaluation against the simulations used, the search's running minimum "
+           + ("and the running minimum of plain Monte Carlo (independent draws, same seed) "
+              "with as many simulations. " if len(b) else ". ")
+           + f"Draws that are not ok (margin −inf, {n_inf}) are drawn on the dotted line.")
+    return _png(fig), cap
+
+
+def fig_levels(rows: pd.DataFrame, levels: list[dict]) -> tuple[str, str]:
+    """Margins of the samples of each subset level (first run), with the thresholds."""
+    r0 = rows[rows["run"] == rows["run"].min()]
+    m = r0["margin"].to_numpy(float)
+    floor = _floor(m)
+    rng = np.random.default_rng(0)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for j in sorted(r0["level"].unique()):
+        v = r0.loc[r0["level"] == j, "margin"].to_numpy(float)
+        x = j + rng.uniform(-0.3, 0.3, len(v))
+        ax.scatter(x, np.where(np.isfinite(v), v, floor), s=5, lw=0,
+                   color=np.where(v < 0, "red", "C0"))
+    for j, lv in enumerate(levels):
+        t = lv.get("threshold")
+        if t is not None and np.isfinite(t):
+            ax.hlines(t, j - 0.4, j + 0.4, color="k", lw=2)
+    ax.axhline(0.0, color="r", ls="--", lw=1)
+    ax.set_xlabel("level j (samples generated conditional on margin < b_j)")
+    ax.set_ylabel("margin")
+    ax.set_xticks(range(len(levels)))
+    fig.tight_layout()
+    cap = ("Subset simulation, first run: the margin of every sample of each level (red: "
+           "failed, margin < 0) and the level's threshold b_j (black bars, the p0-quantile "
+           "of its samples); the last threshold is 0, the failure boundary. Samples that "
+           "are not ok are drawn at the bottom.")
+    return _png(fig), cap
+
+
+def fig_margin_scale(rows: list[dict]) -> tuple[str, str]:
+    """Pass rate (Clopper-Pearson) and worst margin found against the dispersion scale."""
+    s = np.array([r["scale"] for r in rows])
+    p = np.array([r["pass_rate"] for r in rows])
+    lo = np.array([r["ci_low"] for r in rows])
+    hi = np.array([r["ci_high"] for r in rows])
+    ws = np.array([np.nan if r["search_worst_margin"] is None else r["search_worst_margin"]
+                   for r in rows], float)
+    wm = np.array([np.nan if r["mc_worst_margin"] is None else r["mc_worst_margin"]
+                   for r in rows], float)
+    ws = np.where(np.isnan(ws), -np.inf, ws)
+    wm = np.where(np.isnan(wm), -np.inf, wm)
+    floor = _floor(ws, wm)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    a1.errorbar(s, p, yerr=[p - lo, hi - p], fmt="o-", capsize=3)
+    a1.set_xlabel("dispersion scale")
+    a1.set_ylabel("Monte Carlo pass rate (95 % CP interval)")
+    a1.set_ylim(min(0.0, float(lo.min())) - 0.02, 1.02)
+    a2.plot(s, np.maximum(ws, floor), "o-", label="worst margin found by the search")
+    a2.plot(s, np.maximum(wm, floor), "s--", label="worst margin of the Monte Carlo draws")
+    a2.axhline(0.0, color="r", ls="--", lw=1)
+    a2.set_xlabel("dispersion scale")
+    a2.set_ylabel("margin")
+    a2.legend(fontsize=8)
+    fig.tight_layout()
+    cap = ("Against the dispersion scale (every dispersion scaled about its nominal value): "
+           "left, the Monte Carlo pass rate with its 95 % Clopper-Pearson interval; right, "
+           "the worst margin the search found and the worst of the Monte Carlo draws "
+           "(negative = a requirement broken; −inf, a draw not ok, drawn at the bottom).")
+    return _png(fig), cap
