@@ -254,3 +254,17 @@ def test_combine_of_k_equal_runs_divides_the_cov_by_sqrt_k():
         assert cov == pytest.approx(r.cov / math.sqrt(k))
         half = 1.959963984540054 * math.sqrt(math.log1p(cov ** 2))
         assert (lo, hi) == pytest.approx((mean * math.exp(-half), mean * math.exp(half)))
+
+
+def test_subset_gets_below_a_plateau_covering_most_of_the_space():
+    """g = min(0.15, 3 − u_0): 0.15 on 99.8 % of the space (as an aerodynamic study's
+    margin, set by the first step's deflection, which no coefficient moves), below it
+    only for u_0 > 2.85; p_f = P(u_0 > 3) = Φ(−3) = 1.35e-3 exactly. The plateau at the
+    p0-quantile makes the next domain the strict {g < 0.15} (module docstring, "Ties")."""
+    g = lambda u: np.minimum(0.15, 3.0 - u[:, 0])  # noqa: E731
+    r = subset_simulation(g, 2, n_per_level=1000, p0=0.1, seed=4)
+    assert r.converged and r.stopped == "threshold"
+    assert r.levels[0].threshold == 0.15 and r.levels[0].probability < 0.1  # strict level
+    truth = norm.cdf(-3.0)
+    assert abs(r.probability - truth) < 3 * r.cov * r.probability
+    assert r.evaluations < 10_000

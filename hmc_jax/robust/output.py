@@ -18,15 +18,35 @@ import time
 from pathlib import Path
 
 from ..campaign import folder
+from ..errors import HmcError
 from ..files import check_replaceable, replace_folder, write_json, write_parquet, write_text
 
 #: what a search or subset-simulation folder holds (an earlier one may be replaced)
 FILES = (folder.MANIFEST, folder.STUDY, folder.TABLE, "baseline.parquet", folder.LOCK)
 
 
+#: sub-folders other commands write into such a folder (replaced with it)
+OWNED_FOLDERS = ("report", "replay", "compare")
+
+
 def check_out(out: str | Path) -> Path:
-    """``--out`` if a search/rare folder may be written there (HmcError otherwise)."""
-    return check_replaceable(out, "--out", FILES)
+    """``--out`` if a search/rare folder may be written there (HmcError otherwise): a new
+    folder, or an earlier search/rare folder with its reports and replays."""
+    out = Path(out)
+    if out.is_dir() and (out / folder.MANIFEST).is_file():
+        kind = (folder.read_manifest(out) or {}).get("identity", {}).get("kind")
+        if kind not in ("search", "rare"):
+            raise HmcError(f"--out {str(out)!r}: holds a campaign (kind {kind or 'campaign'!r}),"
+                           " not a search or subset simulation; give a new folder")
+    if out.is_dir():
+        other = sorted(p.name for p in out.iterdir()
+                       if (p.name not in OWNED_FOLDERS if p.is_dir() else p.name not in FILES))
+        if other:
+            raise HmcError(f"--out {str(out)!r}: the folder holds {', '.join(other[:5])}, "
+                           "which this command does not write and would be replaced whole; "
+                           "give a new folder or an earlier search/rare folder")
+        return out
+    return check_replaceable(out, "--out", FILES)  # a file, or nothing yet
 
 
 def identity(kind: str, study, rows: int, seed: int, chunk: int) -> dict:

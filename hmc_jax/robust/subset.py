@@ -45,11 +45,15 @@ Values of g: -inf is a failure (below every threshold); nan is read as +inf (not
 failure, never inside a conditional domain) — a failed evaluation is not evidence of
 failure. The raw values are kept in ``SubsetResult.g``.
 
-Ties: the conditional domain is {g ≤ b_j}, and the level's factor is the fraction of
-its samples with g ≤ b_j (≥ p0 when values tie at b_j). If the p0-quantile is -inf (a
-plateau of worst failures holds more than p0 of the level), b_j ≤ 0 and the level is the
-last. A level whose threshold equals the previous one (a plateau of equal finite
-values that the chains cannot get below) stops the run (``stopped="stalled"``).
+Ties: when more than p0·N samples tie at the p0-quantile b_j (a plateau: in an
+aerodynamic study the margin of most draws is set by a requirement no dispersion
+moves, the first step's commanded deflection), the next conditional domain is the
+strict {g < b_j}: its m < p0·N samples below the plateau seed m chains of
+⌈N/m⌉ states each, and the level's factor is m/N_j (N_j: that level's sample count,
+N or slightly more). Without ties the domain is {g ≤ b_j}, p0·N chains of 1/p0 states
+(Au & Beck's scheme exactly). If the p0-quantile is -inf (a plateau of worst failures
+holds more than p0 of the level), b_j ≤ 0 and the level is the last. No sample below a
+plateau, or a threshold that rises, stops the run (``stopped="stalled"``).
 
 Stopping short: when ``max_levels``, ``budget`` or a stall stops the run before a
 threshold reached 0, ``converged`` is False and ``probability`` is the estimate of
@@ -150,34 +154,44 @@ def subset_simulation(g: Callable[[np.ndarray], np.ndarray], d: int, *,
 
     z = rng.standard_normal((n, d))
     values = log.call(g, z, level=0, chain=np.full(n, -1))
-    evaluations, acceptance, chains = n, math.nan, None
+    evaluations, acceptance, shape = n, math.nan, None
     levels: list[Level] = []
     stopped = "max_levels"
     while True:
-        j = len(levels)
-        b = float(np.sort(values, kind="stable")[n_chains - 1])
+        j, size = len(levels), len(values)
+        k = max(int(round(p0 * size)), 1)
+        order = np.argsort(values, kind="stable")
+        b = float(values[order[k - 1]])
         last = b <= 0.0
-        hits = values < 0.0 if last else values <= b
+        # A plateau of equal values at the p0-quantile (a requirement that no dispersion
+        # moves sets the margin of most draws): the next domain is {g < b}, seeded by the
+        # m < k samples strictly below it, and its factor is m / size.
+        strict = not last and int(np.sum(values <= b)) > k and bool(np.any(values < b))
+        stuck = not last and int(np.sum(values <= b)) > k and not strict  # none below
+        hits = values < 0.0 if last else (values < b if strict else values <= b)
         p = float(hits.mean())
-        gamma = 0.0 if chains is None else _gamma(hits.reshape(n_chains, chain_length))
-        cov = math.sqrt((1.0 - p) / (p * n) * (1.0 + gamma)) if p > 0 else math.inf
+        gamma = 0.0 if shape is None else _gamma(hits.reshape(shape))
+        cov = math.sqrt((1.0 - p) / (p * size) * (1.0 + gamma)) if p > 0 else math.inf
         levels.append(Level(0.0 if last else b, p, cov, gamma, acceptance, evaluations))
         if last:
             stopped = "threshold"
             break
-        if j > 0 and b >= levels[j - 1].threshold:
+        if stuck or (j > 0 and b > levels[j - 1].threshold) or (
+                j > 0 and b == levels[j - 1].threshold and not strict):
             stopped = "stalled"
             break
         if j + 1 >= max_levels:
             stopped = "max_levels"
             break
-        if budget is not None and log.count + (n - n_chains) > budget:
+        m = int(hits.sum())
+        length = -(-n // m)  # ceil(N / m): every chain as long, about N new samples
+        if budget is not None and log.count + m * (length - 1) > budget:
             stopped = "budget"
             break
-        seeds = np.argsort(values, kind="stable")[:n_chains]
+        seeds = order[:m]
         z, values, evaluations, acceptance = _chains(
-            g, z[seeds], values[seeds], b, chain_length, proposal_scale, rng, log, j + 1)
-        chains = True
+            g, z[seeds], values[seeds], b, length, proposal_scale, rng, log, j + 1, strict)
+        shape = (m, length)
 
     probability = float(np.prod([lv.probability for lv in levels]))
     total_cov = math.sqrt(sum(lv.cov ** 2 for lv in levels))
@@ -218,7 +232,7 @@ def lognormal_interval(p: float, cov: float) -> tuple[float, float]:
     return p * math.exp(-half), p * math.exp(half)
 
 
-def _chains(g, seeds_z, seeds_g, b, chain_length, scale, rng, log, level):
+def _chains(g, seeds_z, seeds_g, b, chain_length, scale, rng, log, level, strict=False):
     """Run the Nc chains of the next level from their seeds, all chains one step at a
     time; return its samples (chain-major: chain c's states are rows c·Ns … c·Ns+Ns-1),
     their g, the evaluations spent and the acceptance rate."""
@@ -236,7 +250,7 @@ def _chains(g, seeds_z, seeds_g, b, chain_length, scale, rng, log, level):
         changed = np.flatnonzero(keep.any(axis=1))
         if changed.size:
             g_new = log.call(g, candidate[changed], level=level, chain=changed)
-            ok = g_new <= b
+            ok = g_new < b if strict else g_new <= b
             cur_z[changed[ok]], cur_g[changed[ok]] = candidate[changed[ok]], g_new[ok]
             moves += int(ok.sum())
         out_z[:, step], out_g[:, step] = cur_z, cur_g

@@ -1,0 +1,203 @@
+"""Simulations needed to (a) find a first failure and (b) estimate p_f to a CoV of 0.3,
+by plain Monte Carlo, subset simulation and the worst-case search, on the analytic
+problem and on a study (default ``studies/mc/aero_wide.toml``).
+
+    python benchmarks/rare_events.py --json OUT.json [--figure OUT.png]
+        [--study studies/mc/aero_wide.toml] [--mc-draws 400] [--per-level 300]
+        [--population 32] [--search-budget 320] [--skip-study]
+
+Analytic problem (Au & Beck 2001's test case form): g(u) = β − Σ u_i / √d, u ~ N(0, I_d),
+d = 10, failure g < 0, p_f = Φ(−β) exactly; β = 3 and 4.5. The same algorithms as the
+commands (:mod:`hmc_jax.robust.subset`, :mod:`hmc_jax.robust.cmaes`) on it:
+
+- Monte Carlo: (a) the index of the first failing draw of one seeded stream; (b) the
+  first n at which the running estimate's CoV sqrt((1 − p̂)/(n p̂)) ≤ 0.3 (with at least
+  one failure), and the analytic n = (1 − p)/(p · 0.09) beside it;
+- subset simulation (N = 1000 per level, p0 = 0.1): (a) evaluations until the first
+  failing sample; (b) evaluations of independent runs pooled until the CoV ≤ 0.3;
+- search (CMA-ES on g over |u_i| ≤ 4, population 32): (a) evaluations until g < 0; (b)
+  none — a search gives no probability.
+
+Study: the real commands' code paths (``run_campaign``, ``run_rare`` with
+``--target-cov 0.3``, ``run_search --stop-at-failure``) into a temporary folder, the
+counts read from their folders: (a) first failing row; (b) for Monte Carlo the
+sequential rule above on the campaign's rows (or "not reached" within --mc-draws), for
+subset simulation the evaluations it used. Every count is a number of flights; the
+seconds are wall time on this machine (the ratio between methods is the point, not the
+seconds).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+TARGET = 0.3
+
+
+def sequential_mc(failed: np.ndarray, target: float = TARGET) -> int | None:
+    """Smallest n with ≥ 1 failure among the first n and sqrt((1 − p̂)/(n p̂)) ≤ target."""
+    k = np.cumsum(failed)
+    n = np.arange(1, len(failed) + 1)
+    p = k / n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cov = np.sqrt((1 - p) / (n * p))
+    hit = np.flatnonzero((k > 0) & (cov <= target))
+    return int(hit[0]) + 1 if len(hit) else None
+
+
+def analytic(beta: float, d: int = 10, seed: int = 0) -> dict:
+    from hmc_jax.robust import cmaes, subset
+    p = float(stats.norm.cdf(-beta))
+    g = lambda z: beta - np.asarray(z).sum(axis=1) / math.sqrt(d)  # noqa: E731
+    rng = np.random.default_rng(seed)
+    # Monte Carlo, streamed in blocks until the CoV rule is met
+    fails, first, n_cov = [], None, None
+    while n_cov is None and sum(len(f) for f in fails) < 50_000_000:
+        f = g(rng.standard_normal((200_000, d))) < 0
+        fails.append(f)
+        allf = np.concatenate(fails)
+        if first is None and allf.any():
+            first = int(np.argmax(allf)) + 1
+        n_cov = sequential_mc(allf)
+    # subset simulation
+    calls, runs = {"n": 0, "first": None}, []
+
+    def counted(z):
+        v = g(z)
+        if calls["first"] is None and (v < 0).any():
+            calls["first"] = calls["n"] + int(np.argmax(v < 0)) + 1
+        calls["n"] += len(v)
+        return v
+    while True:
+        runs.append(subset.subset_simulation(counted, d, n_per_level=1000, p0=0.1,
+                                             seed=seed + len(runs)))
+        est, cov, ci = subset.combine(runs)
+        if cov <= TARGET:
+            break
+    # search
+    seen = {"n": 0, "first": None}
+
+    def obj(x, gen):
+        v = g(x)
+        if seen["first"] is None and (v < 0).any():
+            seen["first"] = seen["n"] + int(np.argmax(v < 0)) + 1
+        seen["n"] += len(v)
+        return v
+    cmaes.minimize(obj, -4 * np.ones(d), 4 * np.ones(d), budget=3200, popsize=32, seed=seed,
+                   stop_below=0.0)
+    return {"problem": f"g = {beta:g} - sum(u)/sqrt({d})", "p_true": p,
+            "mc": {"first_failure": first, "cov_0.3": n_cov,
+                   "cov_0.3_analytic": math.ceil((1 - p) / (p * TARGET ** 2))},
+            "subset": {"first_failure": calls["first"], "cov_0.3": calls["n"],
+                       "estimate": est, "cov": cov, "interval": list(ci), "runs": len(runs)},
+            "search": {"first_failure": seen["first"], "cov_0.3": None}}
+
+
+def study_part(study: Path, mc_draws: int, per_level: int, population: int,
+               budget: int) -> dict:
+    from hmc_jax.campaign.run import run_campaign
+    from hmc_jax.robust.rare import run_rare
+    from hmc_jax.robust.search import run_search
+    tmp = Path(tempfile.mkdtemp(prefix="hmc-rare-bench-"))
+    out: dict = {"study": str(study)}
+    t0 = time.perf_counter()
+    run_campaign(study, tmp / "mc", draws=mc_draws, progress=True)
+    mc = pd.read_parquet(tmp / "mc" / "draws.parquet").sort_values("draw")
+    failed = ~mc["passed"].to_numpy(bool)
+    k = int(failed.sum())
+    lo, hi = stats.binomtest(k, len(mc)).proportion_ci(0.95, method="exact")
+    out["mc"] = {"draws": len(mc), "failures": k, "estimate": k / len(mc),
+                 "interval": [lo, hi], "first_failure": (int(np.argmax(failed)) + 1
+                                                         if k else None),
+                 "cov_0.3": sequential_mc(failed), "seconds": time.perf_counter() - t0}
+    t0 = time.perf_counter()
+    run_rare(study, tmp / "rare", target_cov=TARGET, per_level=per_level, progress=True)
+    man = json.loads((tmp / "rare" / "manifest.json").read_text())["rare"]
+    rows = pd.read_parquet(tmp / "rare" / "draws.parquet").sort_values("draw")
+    bad = ~rows["passed"].to_numpy(bool)
+    out["subset"] = {"estimate": man["probability"], "cov": man["cov"],
+                     "interval": man["interval"], "runs": len(man["runs"]),
+                     "reached_target": man["reached_target"],
+                     "first_failure": int(np.argmax(bad)) + 1 if bad.any() else None,
+                     "cov_0.3": man["evaluations"] if man["reached_target"] else None,
+                     "evaluations": man["evaluations"], "levels": man["runs"][0]["levels"],
+                     "seconds": time.perf_counter() - t0}
+    t0 = time.perf_counter()
+    run_search(study, tmp / "search", budget=budget, population=population,
+               stop_at_failure=True, baseline=False, progress=True)
+    s = json.loads((tmp / "search" / "manifest.json").read_text())["search"]
+    out["search"] = {"first_failure": s["first_failure_after"], "cov_0.3": None,
+                     "evaluations": s["evaluations"], "best": s["best"],
+                     "seconds": time.perf_counter() - t0}
+    # do the two estimates agree? their 95 % intervals overlap
+    a, b = out["mc"]["interval"], out["subset"]["interval"]
+    out["agree"] = bool(a[0] <= b[1] and b[0] <= a[1])
+    out["folders"] = str(tmp)
+    return out
+
+
+def figure(res: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    parts = [(f"analytic β = {b['problem'].split()[2]}", b) for b in res["analytic"]]
+    if res.get("study"):
+        parts.append((Path(res["study"]["study"]).stem, res["study"]))
+    fig, axs = plt.subplots(1, 2, figsize=(11, 3.8), sharey=False)
+    for ax, key, title in ((axs[0], "first_failure", "(a) simulations to a first failure"),
+                           (axs[1], "cov_0.3", "(b) simulations to estimate p_f, CoV 0.3")):
+        x = np.arange(len(parts))
+        for j, (m, c) in enumerate((("mc", "C1"), ("subset", "C0"), ("search", "C2"))):
+            v = [p[m].get(key) for _, p in parts]
+            h = [np.nan if q is None else q for q in v]
+            ax.bar(x + (j - 1) * 0.27, h, 0.27, color=c, label={"mc": "plain Monte Carlo",
+                   "subset": "subset simulation", "search": "search (CMA-ES)"}[m])
+            for xi, q in zip(x + (j - 1) * 0.27, v):
+                ax.text(xi, (q or 1) * 1.1, "n/a" if q is None else f"{q}", ha="center",
+                        fontsize=7, rotation=90, va="bottom")
+        ax.set_yscale("log")
+        ax.set_xticks(x, [n for n, _ in parts], fontsize=8)
+        ax.set_title(title, fontsize=10)
+        ax.set_ylabel("simulations")
+    axs[0].legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", required=True)
+    ap.add_argument("--figure", default=None)
+    ap.add_argument("--study", default=str(ROOT / "studies/mc/aero_wide.toml"))
+    ap.add_argument("--mc-draws", type=int, default=400)
+    ap.add_argument("--per-level", type=int, default=300)
+    ap.add_argument("--population", type=int, default=32)
+    ap.add_argument("--search-budget", type=int, default=320)
+    ap.add_argument("--skip-study", action="store_true")
+    a = ap.parse_args(argv)
+    res = {"machine": {"python": platform.python_version(), "cpus": __import__("os").cpu_count()},
+           "analytic": [analytic(3.0), analytic(4.5)]}
+    if not a.skip_study:
+        res["study"] = study_part(Path(a.study), a.mc_draws, a.per_level, a.population,
+                                  a.search_budget)
+    Path(a.json).write_text(json.dumps(res, indent=1, default=str))
+    if a.figure:
+        figure(res, Path(a.figure))
+    print(json.dumps(res, indent=1, default=str)[:4000])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
