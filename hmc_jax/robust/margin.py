@@ -85,9 +85,11 @@ def check_arguments(study_path, scales, draws, budget, population, seed):
     budget = DEFAULT_BUDGET if budget is None else budget
     if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
         raise CampaignError(f"--draws = {draws!r}: must be a positive integer")
+    if population is None:  # the campaigns' batch, so one program serves both
+        population = max(min(study.campaign.chunk, draws, 64), 2)
     for t in texts[:1]:
         search_mod.check_arguments(loads(t), budget, population, seed)
-    return study, scales, texts, draws, budget
+    return study, scales, texts, draws, budget, population
 
 
 def _fmt(s: float) -> str:
@@ -98,8 +100,8 @@ def run_margin(study_path, out=None, *, scales="1,1.5,2,3,4", draws=None, budget
                population=None, seed=None, progress=True) -> Path:
     """Run every scale and write ``margin.json`` (default ``runs/<name>-margin``)."""
     study_path = Path(study_path)
-    study, scales, texts, draws, budget = check_arguments(study_path, scales, draws, budget,
-                                                          population, seed)
+    study, scales, texts, draws, budget, population = check_arguments(
+        study_path, scales, draws, budget, population, seed)
     out = Path(out) if out is not None else Path("runs") / f"{study.study.name}-margin"
     check_output_folder(out, "--out")
     if out.is_dir():
