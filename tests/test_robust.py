@@ -111,15 +111,22 @@ def test_margin_column_of_a_campaign_is_the_requirement_table(tiny_campaign):
     _check_margin_columns(df, load(out / folder_mod.STUDY))
 
 
-def test_margin_column_of_search_and_rare_rows(search_folder, rare_folder):
-    """The same on rare_tiny's rows (characteristic plant, 4 requirements): the search, its
-    baseline and subset simulation; the search rows include not-ok draws (−inf)."""
+def test_margin_column_of_search_rows(search_folder):
+    """The same on rare_tiny's rows (characteristic plant, 4 requirements): the search and
+    its baseline; the search rows include not-ok draws (−inf)."""
     study = load(TINY_RARE)
     search = pd.read_parquet(search_folder / "draws.parquet")
-    for df in (search, pd.read_parquet(search_folder / "baseline.parquet"),
-               pd.read_parquet(rare_folder / "draws.parquet")):
+    for df in (search, pd.read_parquet(search_folder / "baseline.parquet")):
         _check_margin_columns(df, study)
     assert (search["status"] != "ok").any()  # the −inf branch is exercised (measured)
+
+
+@pytest.mark.slow  # the subset simulation folder of test_subset_simulation_agrees_...
+def test_margin_column_of_rare_rows(rare_folder, rare_campaign):
+    """The same on subset simulation's rows and the 2000-draw campaign of rare_tiny."""
+    study = load(TINY_RARE)
+    _check_margin_columns(pd.read_parquet(rare_folder / "draws.parquet"), study)
+    _check_margin_columns(rare_campaign, study)
 
 
 _STUDIES = {p: load(p) for p in (TINY_RARE, TINY_MC)}
@@ -294,6 +301,7 @@ def test_stop_at_failure_stops_after_the_first_failing_generation(tmp_path):
 
 # --- 4. subset simulation against plain Monte Carlo -----------------------------------
 
+@pytest.mark.slow  # about 1900 + 2000 flights: 1 to 2 minutes on 2 cores
 def test_subset_simulation_agrees_with_monte_carlo(rare_folder, rare_campaign):
     """Issue 12: "on a study where p_f ≈ 1e-2, subset simulation and plain Monte Carlo
     agree within their intervals". Plain MC: k failures of 2000, Clopper-Pearson 95 %;
