@@ -22,6 +22,7 @@ search, its baseline, subset simulation and the campaign.
 """
 from __future__ import annotations
 
+import json
 import math
 import re
 from pathlib import Path
@@ -410,3 +411,49 @@ def test_summarize_failure_at_the_smallest_scale_has_no_margin():
     h = summarize([_row(1, search_failures=1), _row(2, 5)])
     assert h["margin_scale"] is None and h["bounded"] is True
     assert h["first_failing_scale"] == 1 and h["failing_point"]["scale"] == 1
+
+
+# --- 7. the reports of a search, a subset simulation and a margin folder --------------
+
+def _report(folder: Path) -> tuple[dict, str]:
+    from hmc_jax.analysis.report import write_report
+    paths = write_report(folder)
+    return json.loads(paths["json"].read_text()), paths["html"].read_text()
+
+
+def test_report_of_a_search_says_its_rows_are_not_a_sample(search_folder):
+    """The report of a search opens with every draw against every requirement and the
+    margin against simulations (search and Monte Carlo baseline), and its verdict does
+    not read the evaluations' pass rate as a probability."""
+    summ, page = _report(search_folder)
+    assert summ["figures"][:2] == ["requirement_shares", "search"]
+    assert "Worst-case search (CMA-ES" in summ["verdict"]
+    assert "not a random sample" in summ["verdict"] and "not probabilities" in summ["verdict"]
+    man = json.loads((search_folder / "manifest.json").read_text())
+    assert f"--draw {man['search']['best']['draw']}" in summ["verdict"]
+    # the lead figures come before the first table
+    assert page.index("id='requirement_shares'") < page.index("id='search'") < page.index("<table")
+
+
+@pytest.mark.slow
+def test_report_of_a_subset_simulation_states_the_estimate(rare_folder):
+    summ, page = _report(rare_folder)
+    r = json.loads((rare_folder / "manifest.json").read_text())["rare"]
+    assert summ["figures"][:2] == ["requirement_shares", "levels"]
+    assert f"failure probability {r['probability']:.4g}" in summ["verdict"]
+    assert "<h2>Levels</h2>" in page and "<h2>Failing samples" in page
+
+
+def test_report_of_a_margin_folder(tmp_path):
+    """A margin folder (margin.json only; its scale folders are not needed to draw it)
+    gets the headline, the table and the figure of pass rate and worst margin."""
+    rows = [{**_row(1.0), "pass_rate": 1.0, "ci_low": 0.93, "ci_high": 1.0},
+            {**_row(1.5), "pass_rate": 1.0, "ci_low": 0.93, "ci_high": 1.0},
+            {**_row(2.0, search_failures=3), "pass_rate": 0.96, "ci_low": 0.86,
+             "ci_high": 0.995}]
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "margin.json").write_text(json.dumps(
+        {"study": "x", "scales": rows, "headline": summarize(rows), "command": "hmc-jax margin"}))
+    summ, page = _report(tmp_path / "m")
+    assert summ["headline"]["margin_scale"] == 1.5
+    assert "robustness margin 1.5" in page and page.count("data:image/png;base64,") == 1
