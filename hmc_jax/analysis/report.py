@@ -481,7 +481,7 @@ def write_margin_report(folder: Path, out=None) -> dict[str, Path]:
             f"<h1>{html.escape(title)}</h1><p><b>{html.escape(headline)}</b></p>"
             f"<p>Command: <code>{html.escape(str(m.get('command')))}</code>. Each scale's "
             "campaign and search are ordinary folders (scale-S/mc, scale-S/search) with "
-            f"their own reports.</p><div>{html_table(tab)}</div><figure><img alt=\"{cap_e}\" "
+            f"their own reports.</p><div style='overflow-x:auto'>{html_table(tab)}</div><figure><img alt=\"{cap_e}\" "
             f"src='data:image/png;base64,{png}'/><figcaption>{cap_e}</figcaption></figure>"
             "</body></html>")
     summ = {"headline": m["headline"], "scales": rows, "figures": ["margin_scale"]}

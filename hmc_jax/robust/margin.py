@@ -28,6 +28,7 @@ from ..campaign.run import run_campaign
 from ..errors import CampaignError, StudyError
 from ..files import check_output_folder, write_json, write_text
 from ..study import load, loads, read_text
+from ..study.dispersion import largest_valid_scale
 from . import search as search_mod
 from .space import Space
 
@@ -142,22 +143,28 @@ def run_margin(study_path, out=None, *, scales="1,1.5,2,3,4", draws=None, budget
                      "search_failures": man["search"]["failures"],
                      "failure_found": bool(k < n or man["search"]["failures"] > 0),
                      "folder": sub.name})
-    headline = summarize(rows)
+    limit = largest_valid_scale(study)
+    headline = summarize(rows, limit)
     write_json(out / MARGIN_FILE, {"study": study.study.name, "study_file": str(study_path),
                                    "draws": draws, "budget": budget, "scales": rows,
+                                   "largest_valid_scale": limit,
                                    "headline": headline, "command": folder.command_line()})
     return out
 
 
-def summarize(rows: list[dict]) -> dict:
-    """The robustness margin of the scale table (module docstring)."""
+def summarize(rows: list[dict], largest_valid: float | None = None) -> dict:
+    """The robustness margin of the scale table (module docstring); ``largest_valid``:
+    the largest scale the study's physical limits admit (stated when no scale fails)."""
     failing = [r for r in rows if r["failure_found"]]
     if not failing:
         s = rows[-1]["scale"]
+        limit = ("" if largest_valid is None else
+                 f"; scales above {largest_valid:.5g} are not physical (a dispersed "
+                 "coefficient could change sign there)")
         return {"margin_scale": s, "bounded": False, "first_failing_scale": None,
                 "failing_point": None,
                 "text": f"no failure found at any tested scale (up to {s:g}): the robustness "
-                        f"margin is at least {s:g}"}
+                        f"margin is at least {s:g}{limit}"}
     first = failing[0]
     below = [r["scale"] for r in rows if r["scale"] < first["scale"]]
     where = ("search" if first["search_failures"] else "mc")

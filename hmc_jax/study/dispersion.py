@@ -193,6 +193,16 @@ def _scaled_study(study, s: float):
     return dataclasses.replace(study, dispersions=dataclasses.replace(disp, **items))
 
 
+def largest_valid_scale(study, upto: float = 1e3) -> float | None:
+    """The largest ``[dispersions] scale`` (≤ ``upto``) whose scaled dispersions are all
+    valid, or None if ``upto`` itself is (nothing limits the scale)."""
+    try:
+        check_dispersions(_scaled_study(study, upto))
+        return None
+    except StudyError:
+        return _largest_scale(study, upto)
+
+
 def _largest_scale(study, s_bad: float) -> float:
     """Bisection for the largest scale in [0, s_bad) whose scaled study passes the checks
     (the checks are monotone in the scale: the ranges grow with it)."""
