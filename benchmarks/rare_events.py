@@ -157,17 +157,20 @@ def figure(res: dict, path: Path) -> None:
         parts.append((Path(res["study"]["study"]).stem, res["study"]))
     fig, axs = plt.subplots(1, 2, figsize=(11, 3.8), sharey=False)
     for ax, key, title in ((axs[0], "first_failure", "(a) simulations to a first failure"),
-                           (axs[1], "cov_0.3", "(b) simulations to estimate p_f, CoV 0.3")):
+                           (axs[1], "cov_0.3", "(b) simulations to estimate p_f, CoV 0.3 (a search gives none)")):
         x = np.arange(len(parts))
-        for j, (m, c) in enumerate((("mc", "C1"), ("subset", "C0"), ("search", "C2"))):
+        methods = (("mc", "C1"), ("subset", "C0")) + ((("search", "C2"),)
+                                                      if key == "first_failure" else ())
+        for j, (m, c) in enumerate(methods):
             v = [p[m].get(key) for _, p in parts]
             h = [np.nan if q is None else q for q in v]
             ax.bar(x + (j - 1) * 0.27, h, 0.27, color=c, label={"mc": "plain Monte Carlo",
                    "subset": "subset simulation", "search": "search (CMA-ES)"}[m])
             for xi, q in zip(x + (j - 1) * 0.27, v):
-                ax.text(xi, (q or 1) * 1.1, "n/a" if q is None else f"{q}", ha="center",
-                        fontsize=7, rotation=90, va="bottom")
+                if q is not None:
+                    ax.text(xi, q * 1.15, f"{q:,}", ha="center", fontsize=7, va="bottom")
         ax.set_yscale("log")
+        ax.set_ylim(top=ax.get_ylim()[1] * 20)
         ax.set_xticks(x, [n for n, _ in parts], fontsize=8)
         ax.set_title(title, fontsize=10)
         ax.set_ylabel("simulations")
@@ -186,7 +189,12 @@ def main(argv=None) -> int:
     ap.add_argument("--population", type=int, default=32)
     ap.add_argument("--search-budget", type=int, default=320)
     ap.add_argument("--skip-study", action="store_true")
+    ap.add_argument("--figure-only", metavar="JSON", default=None,
+                    help="redraw --figure from a results file instead of measuring")
     a = ap.parse_args(argv)
+    if a.figure_only:
+        figure(json.loads(Path(a.figure_only).read_text()), Path(a.figure))
+        return 0
     res = {"machine": {"python": platform.python_version(), "cpus": __import__("os").cpu_count()},
            "analytic": [analytic(3.0), analytic(4.5)]}
     if not a.skip_study:

@@ -90,8 +90,9 @@ def fig_search(rows: pd.DataFrame, base: pd.DataFrame | None) -> tuple[str, str]
                 lw=2, label="plain Monte Carlo: worst so far")
     ax.axhline(0.0, color="r", ls="--", lw=1, label="margin 0 (a requirement on its bound)")
     ax.axhline(floor, color="k", ls=":", lw=0.8)
+    ax.set_yscale("symlog", linthresh=0.1)
     ax.set_xlabel("simulations used")
-    ax.set_ylabel("margin  min_r (bound − value)/bound")
+    ax.set_ylabel("margin (linear within ±0.1, log beyond)")
     ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
     n_inf = int(np.sum(~np.isfinite(m))) + int(np.sum(~np.isfinite(b)))
@@ -120,8 +121,9 @@ def fig_levels(rows: pd.DataFrame, levels: list[dict]) -> tuple[str, str]:
         if t is not None and np.isfinite(t):
             ax.hlines(t, j - 0.4, j + 0.4, color="k", lw=2)
     ax.axhline(0.0, color="r", ls="--", lw=1)
+    ax.set_yscale("symlog", linthresh=0.1)  # the thresholds near 0 and failures at −100s
     ax.set_xlabel("level j (samples generated conditional on margin < b_j)")
-    ax.set_ylabel("margin")
+    ax.set_ylabel("margin (linear within ±0.1, logarithmic beyond)")
     ax.set_xticks(range(len(levels)))
     fig.tight_layout()
     cap = ("Subset simulation, first run: the margin of every sample of each level (red: "
