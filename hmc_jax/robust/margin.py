@@ -24,7 +24,7 @@ from pathlib import Path
 
 from ..analysis.statistics import clopper_pearson
 from ..campaign import folder
-from ..campaign.run import run_campaign
+from ..campaign.run import check_arguments as campaign_arguments, run_campaign
 from ..errors import CampaignError, StudyError
 from ..files import check_output_folder, write_json, write_text
 from ..study import load, loads, read_text
@@ -90,6 +90,7 @@ def check_arguments(study_path, scales, draws, budget, population, seed):
         population = max(min(study.campaign.chunk, draws, 64), 2)
     for t in texts[:1]:
         search_mod.check_arguments(loads(t), budget, population, seed)
+        campaign_arguments(loads(t), draws, None, seed, ())  # e.g. a Saltelli size
     return study, scales, texts, draws, budget, population
 
 
@@ -120,7 +121,7 @@ def run_margin(study_path, out=None, *, scales="1,1.5,2,3,4", draws=None, budget
         spath = sub / "study.toml"
         if not spath.exists() or spath.read_text(encoding="utf-8") != text:
             write_text(spath, text)
-        run_campaign(spath, sub / "mc", draws=draws, progress=progress)
+        run_campaign(spath, sub / "mc", draws=draws, seed=seed, progress=progress)
         man = folder.read_manifest(sub / "search") if (sub / "search").is_dir() else None
         if not (man and man.get("status") == "complete"
                 and man["identity"]["study_sha256"] == folder.study_digest(loads(text))
