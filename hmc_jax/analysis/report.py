@@ -16,9 +16,7 @@ folder is left as it was. ``summary.json`` is strict JSON (a missing value is ``
 """
 from __future__ import annotations
 
-import base64
 import html
-import io
 import warnings
 from pathlib import Path
 from typing import NamedTuple
@@ -33,6 +31,7 @@ import pandas as pd  # noqa: E402
 from . import statistics as analysis  # noqa: E402
 from .plots import axis_limits, off_scale_note  # noqa: E402
 from . import robust_report  # noqa: E402
+from .robust_report import png_base64 as _png  # noqa: E402
 from .tables import (check_metric_columns, html_table,  # noqa: E402
                      markdown_table)
 from ..errors import AnalysisError  # noqa: E402
@@ -44,6 +43,12 @@ from ..study.requirements import requirements  # noqa: E402
 ENVELOPE = (50.0, ((90.0, 0.35), (99.73, 0.15)))
 #: the files of a report folder (an existing folder holding only these may be replaced)
 REPORT_FILES = ("report.html", "report.md", "summary.json")
+#: the style of every report page (a wide table scrolls instead of leaving the page)
+CSS = ("body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:"
+       "collapse;font-size:12px}td,th{border:1px solid #ccc;padding:2px 6px}"
+       ".verdict{font-size:15px}img{max-width:100%}figure{margin:1.5em 0}"
+       "figcaption{font-size:13px;color:#333;max-width:900px}"
+       ".wide{overflow-x:auto}")
 #: figures placed right after the verdict, before the tables
 LEAD_FIGURES = ("requirement_shares", "search", "levels")
 
@@ -51,13 +56,6 @@ LEAD_FIGURES = ("requirement_shares", "search", "levels")
 class Figure(NamedTuple):
     png: str      # base64 PNG
     caption: str  # what it shows, in words (the HTML's figcaption and the Markdown list)
-
-
-def _png(fig) -> str:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
-    return base64.b64encode(buf.getvalue()).decode()
 
 
 # ----------------------------------------------------------------------------- figures
@@ -391,13 +389,8 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
                  f"<div class='wide'>{html_table(tab)}</div>" if len(tab) else "<p>(none)</p>"]
     body.append("<h2>Figures</h2>")
     body += [figure_html(n, f) for n, f in figs.items() if n not in LEAD_FIGURES]
-    css = ("body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:"
-           "collapse;font-size:12px}td,th{border:1px solid #ccc;padding:2px 6px}"
-           ".verdict{font-size:15px}img{max-width:100%}figure{margin:1.5em 0}"
-           "figcaption{font-size:13px;color:#333;max-width:900px}"
-           ".wide{overflow-x:auto}")  # a wide table scrolls instead of leaving the page
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(study.study.name)}"
-            f" robustness report</title><style>{css}</style></head><body>{''.join(body)}"
+            f" robustness report</title><style>{CSS}</style></head><body>{''.join(body)}"
             "</body></html>")
     summ["verdict"] = verdict
     summ["figures"] = list(figs)
@@ -475,13 +468,11 @@ def write_margin_report(folder: Path, out=None) -> dict[str, Path]:
     md = [f"# {title}", "", f"**{headline}**", "", markdown_table(tab), "", f"- {cap}", ""]
     cap_e = html.escape(cap, quote=True)
     page = ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>"
-            f"{html.escape(title)}</title><style>body{{font-family:sans-serif;max-width:1100px;"
-            "margin:auto}table{border-collapse:collapse;font-size:12px}td,th{border:1px solid "
-            "#ccc;padding:2px 6px}img{max-width:100%}</style></head><body>"
+            f"{html.escape(title)}</title><style>{CSS}</style></head><body>"
             f"<h1>{html.escape(title)}</h1><p><b>{html.escape(headline)}</b></p>"
             f"<p>Command: <code>{html.escape(str(m.get('command')))}</code>. Each scale's "
             "campaign and search are ordinary folders (scale-S/mc, scale-S/search) with "
-            f"their own reports.</p><div style='overflow-x:auto'>{html_table(tab)}</div><figure><img alt=\"{cap_e}\" "
+            f"their own reports.</p><div class='wide'>{html_table(tab)}</div><figure><img alt=\"{cap_e}\" "
             f"src='data:image/png;base64,{png}'/><figcaption>{cap_e}</figcaption></figure>"
             "</body></html>")
     summ = {"headline": m["headline"], "scales": rows, "figures": ["margin_scale"]}

@@ -2,7 +2,7 @@
 search's margin against simulations, a subset simulation's levels, and the margin
 against scale of ``hmc-jax margin``.
 
-Figures return base64 PNG (:func:`hmc_jax.analysis.report._png` style); a margin of −inf
+Figures return base64 PNG (:func:`png_base64`, also the campaign report's); a margin of −inf
 (a draw that is not ``ok``) is drawn at the bottom of its axis, marked and counted in
 the caption, never dropped.
 """
@@ -24,7 +24,8 @@ from ..study.requirements import requirements  # noqa: E402
 SHARE_RANGE = (1e-3, 1e2)
 
 
-def _png(fig) -> str:
+def png_base64(fig) -> str:
+    """The figure as base64 PNG (closed afterwards): how every report embeds figures."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
@@ -62,7 +63,7 @@ def fig_requirement_shares(df: pd.DataFrame, study) -> tuple[str, str]:
            f"is the bound. {n_bad if n_bad is not None else '?'} draws fail at least one "
            f"requirement. Values outside [{lo:g}, {hi:g}] × bound, and missing values of "
            f"draws that are not ok, are drawn at the axis ends ({off} points).")
-    return _png(fig), cap
+    return png_base64(fig), cap
 
 
 def _floor(*arrays) -> float:
@@ -101,7 +102,7 @@ def fig_search(rows: pd.DataFrame, base: pd.DataFrame | None) -> tuple[str, str]
            + ("and the running minimum of plain Monte Carlo (independent draws, same seed) "
               "with as many simulations. " if len(b) else ". ")
            + f"Draws that are not ok (margin −inf, {n_inf}) are drawn on the dotted line.")
-    return _png(fig), cap
+    return png_base64(fig), cap
 
 
 def fig_levels(rows: pd.DataFrame, levels: list[dict]) -> tuple[str, str]:
@@ -130,7 +131,7 @@ def fig_levels(rows: pd.DataFrame, levels: list[dict]) -> tuple[str, str]:
            "failed, margin < 0) and the level's threshold b_j (black bars, the p0-quantile "
            "of its samples); the last threshold is 0, the failure boundary. Samples that "
            "are not ok are drawn at the bottom.")
-    return _png(fig), cap
+    return png_base64(fig), cap
 
 
 def fig_margin_scale(rows: list[dict]) -> tuple[str, str]:
@@ -162,4 +163,4 @@ def fig_margin_scale(rows: list[dict]) -> tuple[str, str]:
            "left, the Monte Carlo pass rate with its 95 % Clopper-Pearson interval; right, "
            "the worst margin the search found and the worst of the Monte Carlo draws "
            "(negative = a requirement broken; −inf, a draw not ok, drawn at the bottom).")
-    return _png(fig), cap
+    return png_base64(fig), cap

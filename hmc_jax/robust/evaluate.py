@@ -25,9 +25,10 @@ from ..loops.settings import engine_setup
 class Evaluator:
     """Runs batches of unit-cube points of ``study`` (host side; the engine is jitted)."""
 
-    def __init__(self, study, seed: int, batch: int, progress=None):
+    def __init__(self, study, seed: int, batch: int, progress=None, setup=None):
         self.study, self.seed, self.batch = study, int(seed), int(batch)
-        self.setup = engine_setup(study)
+        # another evaluator's setup (same study) is re-used: one engine for both
+        self.setup = engine_setup(study) if setup is None else setup
         self.count = 0          # evaluations so far: the next row's draw index
         self.progress = progress  # a tqdm bar (or None), advanced per batch
 

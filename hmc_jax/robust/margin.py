@@ -88,9 +88,9 @@ def check_arguments(study_path, scales, draws, budget, population, seed):
         raise CampaignError(f"--draws = {draws!r}: must be a positive integer")
     if population is None:  # the campaigns' batch, so one program serves both
         population = max(min(study.campaign.chunk, draws, 64), 2)
-    for t in texts[:1]:
-        search_mod.check_arguments(loads(t), budget, population, seed)
-        campaign_arguments(loads(t), draws, None, seed, ())  # e.g. a Saltelli size
+    first = loads(texts[0])  # the scale changes no argument rule: one scale checks all
+    search_mod.check_arguments(first, budget, population, seed)
+    campaign_arguments(first, draws, None, seed, ())  # e.g. a Saltelli draw count
     return study, scales, texts, draws, budget, population
 
 

@@ -98,8 +98,7 @@ def run_search(study_path, out=None, *, budget: int, population: int | None = No
     if baseline:
         t1 = time.perf_counter()
         n = len(rows)
-        ev_b = Evaluator(study, seed, pop, progress=bar)
-        ev_b.setup = ev.setup  # the same compiled engine
+        ev_b = Evaluator(study, seed, pop, progress=bar, setup=ev.setup)
         u = unit_points("mc", seed, np.arange(n), space.names, n)
         base = ev_b(u)
         tables["baseline.parquet"] = base
