@@ -293,7 +293,7 @@ def test_a_corrupt_trajectory_file_is_named(folders, tmp_path, capsys, damage):
     f.write_bytes(data[: len(data) // 2] if damage == "truncated" else bytes(len(data)))
     assert main(["report", str(camp)]) == 2
     line = one_error_line(capsys)
-    assert str(f) in line and "cannot be read as Parquet" in line
+    assert str(f) in line and "not a readable Parquet table" in line
     assert not (camp / "report").exists()
 
 
@@ -342,3 +342,19 @@ def test_report_of_an_empty_table_and_of_a_table_without_a_metric(folders, tmp_p
     assert main(["report", str(nophi)]) == 2
     line = one_error_line(capsys)
     assert "phi_err_deg (phi_tracking)" in line and str(nophi / "draws.parquet") in line
+
+
+@pytest.mark.parametrize("command", ["replay", "compare"])
+def test_replay_and_compare_refuse_a_table_without_a_metric(folders, tmp_path, capsys, command):
+    """The requirement columns are checked where every reader loads a folder
+    (statistics.load_campaign), so replay and compare refuse what report refuses; replay
+    used not to check them and would rerun the draw and compare what it could."""
+    nophi = edited_copy(folders["ok"], tmp_path / "nophi",
+                        lambda df: df.drop(columns=["phi_err_deg"]))
+    args = (["replay", str(nophi), "--draw", "1", "--out", str(tmp_path / "out")]
+            if command == "replay" else
+            ["compare", str(folders["ok"]), str(nophi), "--out", str(tmp_path / "out")])
+    assert main(args) == 2
+    line = one_error_line(capsys)
+    assert "phi_err_deg (phi_tracking)" in line and str(nophi / "draws.parquet") in line
+    assert not (tmp_path / "out").exists()

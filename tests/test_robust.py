@@ -157,10 +157,9 @@ def _rows(draw):
 @given(_rows())
 def test_margins_agree_with_claims(case):
     """Synthetic rows (values on, just beside and around the bounds, NaN, every status):
-    ``margin ≥ 0 ⇔ status ok and claims(row)['all']``, wherever the required metrics are
-    present. A NaN required metric is where the two differ by definition: claims()
-    leaves it undecided (out of 'all'), margins() fails it (−inf); the engine never
-    writes one with status ok (a non-finite state is status nonfinite)."""
+    ``margin ≥ 0 ⇔ status ok and claims(row)['all']``, always. One rule for a NaN
+    required metric: not measured, so not met (claims False, margin −inf); the engine
+    never writes one with status ok (a non-finite state is status nonfinite)."""
     study, df = case
     m, which = margins(df, study)
     required = [r.column for r in requirements(study)]
@@ -169,10 +168,8 @@ def test_margins_agree_with_claims(case):
                    for k, v in row.items()}
         ok = row["status"] == "ok"
         complete = not any(math.isnan(row[c]) for c in required)
-        expect = ok and claims(metrics, study)["all"] and complete
-        assert (m[i] >= 0) == expect, (row.to_dict(), m[i])
-        if complete:
-            assert (m[i] >= 0) == (ok and claims(metrics, study)["all"])
+        assert (m[i] >= 0) == (ok and claims(metrics, study)["all"]), (row.to_dict(), m[i])
+        assert (m[i] >= 0) == (ok and claims(row.to_dict(), study)["all"])  # NaN as NaN
         assert (which[i] == STATUS_REQUIREMENT) == (not ok)
         if not ok or not complete:
             assert m[i] == NOT_OK_MARGIN
@@ -433,6 +430,17 @@ def test_report_of_a_search_says_its_rows_are_not_a_sample(search_folder):
     assert f"--draw {man['search']['best']['draw']}" in summ["verdict"]
     # the lead figures come before the first table
     assert page.index("id='requirement_shares'") < page.index("id='search'") < page.index("<table")
+    _no_sensitivities(summ, page)
+
+
+def _no_sensitivities(summ: dict, page: str) -> None:
+    """Rows an algorithm chose get no PRCC (it would describe the algorithm's path): no
+    sensitivity figure, none in the verdict or summary.json, and the page says why."""
+    assert not {"sensitivity_failure", "sensitivity_worst", "scatter"} & set(summ["figures"])
+    assert summ["sensitivity"] == [] and summ["top_sensitivities"] == []
+    assert "Strongest sensitivities" not in summ["verdict"]
+    assert "No sensitivities (PRCC) here" in summ["sensitivity_left_out"]
+    assert "No sensitivities (PRCC) here" in page
 
 
 @pytest.mark.slow
@@ -442,6 +450,7 @@ def test_report_of_a_subset_simulation_states_the_estimate(rare_folder):
     assert summ["figures"][:2] == ["requirement_shares", "levels"]
     assert f"failure probability {r['probability']:.4g}" in summ["verdict"]
     assert "<h2>Levels</h2>" in page and "<h2>Failing samples" in page
+    _no_sensitivities(summ, page)
 
 
 def test_report_of_a_margin_folder(tmp_path):

@@ -34,7 +34,7 @@ from ..errors import AnalysisError
 from ..models.channels import MODEL_PARAMS
 from ..study.requirements import requirements
 from . import statistics as analysis
-from .tables import check_metric_columns, markdown_table
+from .tables import markdown_table
 from ..files import check_replaceable, json_ready, replace_folder, write_json, write_text
 
 ALPHA = 0.05
@@ -113,11 +113,6 @@ def compare(dir_a: str | Path, dir_b: str | Path) -> dict:
     and what is not comparable: module docstring)."""
     da, sa, ma = analysis.load_campaign(dir_a)
     db, sb, mb = analysis.load_campaign(dir_b)
-    for d, st, name in ((da, sa, dir_a), (db, sb, dir_b)):
-        if not len(d):
-            raise AnalysisError(f"campaign folder {str(name)!r}: draws.parquet has no rows; "
-                                "a comparison needs at least one draw on each side")
-        check_metric_columns(d, st, f"draws table {str(Path(name) / 'draws.parquet')!r}")
     ia, ib = ma.get("identity", {}) or {}, mb.get("identity", {}) or {}
     diffs = [{"what": "campaign", "key": k, "a": ia.get(k), "b": ib.get(k)}
              for k in IDENTITY_KEYS if ia.get(k) != ib.get(k)]

@@ -32,8 +32,7 @@ from . import statistics as analysis  # noqa: E402
 from .plots import axis_limits, off_scale_note  # noqa: E402
 from . import robust_report  # noqa: E402
 from .robust_report import png_base64 as _png  # noqa: E402
-from .tables import (check_metric_columns, html_table,  # noqa: E402
-                     markdown_table)
+from .tables import html_table, markdown_table  # noqa: E402
 from ..errors import AnalysisError  # noqa: E402
 from ..files import check_replaceable, replace_folder, write_json, write_text  # noqa: E402
 from ..campaign.folder import read_parquet  # noqa: E402
@@ -220,11 +219,7 @@ def load_trajectories(folder: Path, study, draws=None) -> tuple[list[pd.DataFram
             continue
         fix = ("; delete it to build the report without it, or rerun the campaign into a "
                "new folder with --trajectories")
-        try:
-            tr = pd.read_parquet(f)
-        except Exception as exc:  # pyarrow's errors (ArrowInvalid, OSError, ...) vary
-            raise AnalysisError(f"trajectory file {str(f)!r}: cannot be read as Parquet "
-                                f"({type(exc).__name__}: {exc}){fix}") from None
+        tr = read_parquet(f, error=AnalysisError)
         missing = [c for c in need if c not in tr.columns]
         if missing:
             raise AnalysisError(f"trajectory file {str(f)!r}: missing columns {missing!r}{fix}")
@@ -251,11 +246,13 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
                     "--out" if out is not None else "--out (default DIR/report)", REPORT_FILES)
     df, study, manifest = analysis.load_campaign(folder)
     kind = manifest["identity"].get("kind", "campaign")
-    if not len(df):
-        raise AnalysisError(f"campaign folder {str(folder)!r}: draws.parquet has no rows; "
-                            "a report needs at least one draw")
-    check_metric_columns(df, study, f"draws table {str(folder / 'draws.parquet')!r}")
     summ = analysis.summary(folder, loaded=(df, study, manifest))
+    sampled = kind not in CHOSEN_KINDS
+    if not sampled:
+        # an algorithm chose these rows (it crowds where the margin is low): a rank
+        # correlation over them describes its path, not the dispersions
+        summ["sensitivity"], summ["top_sensitivities"] = [], []
+        summ["sensitivity_left_out"] = SENSITIVITY_LEFT_OUT
     flags = analysis.requirement_flags(df, study)
     req = pd.DataFrame(summ["requirements"])
     sens = pd.DataFrame(summ["sensitivity"])
@@ -354,6 +351,8 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
         notes.append(f"identifier.estimate = {estimate!r}: f1, f2 and g are held at the prior "
                      "(model.<channel>), so the characteristic-model table shows the prior's "
                      "mismatch with the true model, not an identification error.")
+    if not sampled:
+        notes.append(SENSITIVITY_LEFT_OUT)
     if stray:
         notes.append(f"Left out of the envelopes: {', '.join(stray)} in trajectories/, of draws "
                      "the draws table does not hold.")
@@ -403,6 +402,15 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
 
     replace_folder(out, fill)  # the report folder appears whole, or not at all
     return {"html": out / "report.html", "md": out / "report.md", "json": out / "summary.json"}
+
+
+#: folder kinds whose rows an algorithm chose (not a random sample of the dispersions)
+CHOSEN_KINDS = ("search", "rare")
+SENSITIVITY_LEFT_OUT = (
+    "No sensitivities (PRCC) here: the evaluations were chosen by the search or the subset "
+    "simulation, not sampled from the dispersions, so rank correlations over them would "
+    "describe the algorithm's path, not the parameters' influence; a Monte Carlo campaign "
+    "of the study gives them (its report, or this folder's baseline for a search).")
 
 
 def _method_part(kind, folder, df, manifest, figs):

@@ -38,6 +38,7 @@ from ..models.channels import MODEL_PARAMS
 from ..campaign.folder import read_complete
 from ..study import Study
 from ..study.requirements import Requirement, margins, requirements
+from .tables import check_metric_columns
 
 CONFIDENCE = 0.95
 PERCENTILES = (50.0, 90.0, 99.0, 99.73)
@@ -53,10 +54,14 @@ def load_campaign(folder: str | Path) -> tuple[pd.DataFrame, Study, dict]:
 
     Read through the folder protocol (:func:`hmc_jax.campaign.folder.read_complete`):
     the stored study must still hash to the manifest's identity, and every file must
-    be readable; the table must then hold the manifest's draws, each once.
+    be readable; the table must then hold the manifest's draws, each once, and the
+    metric column of every requirement of its study's plant
+    (:func:`~hmc_jax.analysis.tables.check_metric_columns`). ``report``, ``compare`` and
+    ``replay`` all read a folder through here.
     """
     df, study, manifest = read_complete(folder, error=AnalysisError)
     check_table(df, manifest["identity"].get("draws"))
+    check_metric_columns(df, study, f"draws table {str(Path(folder) / 'draws.parquet')!r}")
     if "margin" not in df.columns:  # a folder written before the margin column existed
         df["margin"], df["margin_requirement"] = margins(df, study)
     return df, study, manifest
