@@ -92,11 +92,14 @@ def test_claims_bounds_none_and_nan():
     assert all(c.values())  # 25° = δmax and 60 °/s = ωmax meet their bounds (≤)
     c = claims(_metrics(max_abs_da_deg=25.01), st)
     assert c["input_da"] is False and c["all"] is False
-    # None and NaN (float or numpy) are "not decided": None, left out of "all"
+    # None and NaN (float or numpy) of a requirement of the plant: not measured, not met
+    # (the rule of margins(): -inf); each alone makes "all" False
     c = claims(_metrics(phi_err_deg=None, max_abs_dr_deg=math.nan,
                         max_abs_wz_deg_s=np.float64("nan")), st)
-    assert c["phi_tracking"] is None and c["input_dr"] is None and c["rate_wz"] is None
-    assert c["all"] is True
+    assert c["phi_tracking"] is False and c["input_dr"] is False and c["rate_wz"] is False
+    assert c["all"] is False
+    for key in ("phi_err_deg", "max_abs_dr_deg", "max_abs_wz_deg_s"):
+        assert claims(_metrics(**{key: np.float64("nan")}), st)["all"] is False, key
     c = claims(_metrics(phi_err_deg=None, alpha_err_deg=0.6), st)
     assert c["alpha_tracking"] is False and c["all"] is False
     # the characteristic plant: its metrics of the lateral channels are None

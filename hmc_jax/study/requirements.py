@@ -131,17 +131,21 @@ def requirements(study: Study) -> tuple[Requirement, ...]:
 def claims(metrics: Mapping, study: Study) -> dict:
     """``{name: metric ≤ bound}`` for every requirement of :func:`table`, and ``all``.
 
-    A requirement whose metric is None or NaN in ``metrics`` (a channel the plant does
-    not simulate) is None and left out of ``all``; ``all`` of no decided claim is True.
+    One rule with :func:`margins`: a requirement of the study's plant
+    (:func:`requirements`) whose metric is None or NaN could not be measured, and is not
+    met (False; its margin is −inf). A requirement of another plant (a channel this plant
+    does not simulate) is None and left out of ``all``.
     """
-    out = {r.name: _le(metrics[r.column], r.bound) for r in table(study)}
+    mine = {r.name for r in requirements(study)}
+    out = {r.name: (_le(metrics.get(r.column), r.bound) if r.name in mine else None)
+           for r in table(study)}
     out["all"] = all(v for v in out.values() if v is not None)
     return out
 
 
-def _le(v, bound):
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return None
+def _le(v, bound) -> bool:
+    if v is None or (isinstance(v, (float, np.floating)) and math.isnan(v)):
+        return False  # not measured: not met
     return bool(v <= bound)
 
 
