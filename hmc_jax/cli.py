@@ -44,14 +44,13 @@ def _cmd_run(args) -> int:
     if len(studies) > 1 and len(set(names)) != len(names):
         raise HmcError(f"study.name values {names!r}: must differ when several studies "
                        "are run into one --out folder")
-    from .files import check_output_folder, check_replaceable
+    from .files import check_replaceable
     from .runner import RUN_FILES
-    check_output_folder(args.out, "--out")
-    outs = [Path(args.out) if len(studies) == 1 else Path(args.out) / st.study.name
-            for _, st in studies]
-    for o in outs:
-        check_output_folder(o, "--out")
-        check_replaceable(o, "--out", RUN_FILES)
+    # every output folder checked once, before any study runs (replace_folder guards
+    # each write again for library callers of run_study)
+    for _, st in studies:
+        check_replaceable(Path(args.out) if len(studies) == 1 else Path(args.out) / st.study.name,
+                          "--out", RUN_FILES)
     interrupt.set_message(lambda signum: "the study being run was not written (only the "
                                          "studies reported finished above are in "
                                          f"{str(args.out)!r})",

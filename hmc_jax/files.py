@@ -5,7 +5,8 @@ final ``os.replace`` is atomic), flushes it to disk (``fsync`` of the file, then
 folder, so a power cut after the rename cannot leave an empty file under the final
 name) and removes the temporary on any failure. A temporary's name carries the
 writer's PID, ``.NAME.PID.tmp``, so one left by a killed process is recognised as
-stale (its PID is not running) and removed by :func:`remove_stale_temporaries`.
+stale (its PID is not running, or it is this process's PID but not one of this
+process's registered temporaries) and removed by :func:`remove_stale_temporaries`.
 
 While a rename is in progress a Ctrl-C or SIGTERM waits for it
 (:func:`hmc_jax.interrupt.critical`); a folder being filled is registered with
@@ -64,6 +65,7 @@ def write_atomic(path: str | Path, write: Callable[[Path], object]) -> Path:
     if path.is_dir():
         raise HmcError(f"{str(path)!r} is a folder; a file of that name cannot be written")
     tmp = _tmp_name(path)
+    interrupt.discard_on_interrupt(tmp)
     try:
         write(tmp)
         _fsync_file(tmp)
@@ -71,6 +73,7 @@ def write_atomic(path: str | Path, write: Callable[[Path], object]) -> Path:
             os.replace(tmp, path)
         _fsync_dir(path.parent)
     finally:
+        interrupt.keep(tmp)
         if tmp.exists():
             tmp.unlink()
     return path
@@ -161,7 +164,8 @@ def _recover(out: Path) -> None:
     """
     for p in sorted(out.parent.iterdir()):
         m = _TMP.match(p.name)
-        if m is None or _alive(int(m["pid"])) or m["name"] not in (out.name, f"{out.name}.old"):
+        if m is None or _being_written(p, int(m["pid"])) or \
+                m["name"] not in (out.name, f"{out.name}.old"):
             continue
         if m["name"] == f"{out.name}.old" and not out.exists():
             p.rename(out)
@@ -198,14 +202,16 @@ def check_replaceable(out: str | Path, what: str, owned: tuple[str, ...]) -> Pat
 
     ``what`` names the path in the message (``"--out"``, or the default's description);
     ``owned`` are the file names (glob patterns) the command writes there. Refused
-    (HmcError, nothing written): a path that exists and is not a folder, and a folder
-    holding anything else (it would be lost with the replaced folder).
+    (HmcError, nothing written): a path that exists and is not a folder, one that cannot
+    be created or written (:func:`check_output_folder`), and a folder holding anything
+    else (it would be lost with the replaced folder).
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise HmcError(f"{what} {str(out)!r}: is a file, not a folder; give the path of "
                             "a folder (created, or replaced whole if it holds an earlier "
                             "output)")
+    check_output_folder(out, what)
     if out.is_dir():
         other = sorted(p.name for p in out.iterdir()
                        if p.is_dir() or not any(fnmatch.fnmatch(p.name, g) for g in owned))
@@ -228,13 +234,22 @@ def remove_stale_temporaries(folder: str | Path) -> list[Path]:
         return removed
     for p in folder.iterdir():
         m = _TMP.match(p.name)
-        if m is None or (int(m["pid"]) != os.getpid() and _alive(int(m["pid"]))):
-            continue
-        if int(m["pid"]) == os.getpid() and p in interrupt.discardable():
+        if m is None or _being_written(p, int(m["pid"])):
             continue
         shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
         removed.append(p)
     return removed
+
+
+def _being_written(p: Path, pid: int) -> bool:
+    """Whether temporary ``p`` (named with writer ``pid``) is still being written.
+
+    One rule: its writer is running and writing it. Every temporary this process makes is
+    registered with :func:`hmc_jax.interrupt.discard_on_interrupt` while it exists, so for
+    this PID the registry says; one naming this PID that is not registered was left by a
+    dead process whose PID this one reuses (a container restarts its PIDs). For another
+    PID, whether that process runs."""
+    return p in interrupt.discardable() if pid == os.getpid() else _alive(pid)
 
 
 def is_temporary(name: str) -> bool:
