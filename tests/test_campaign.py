@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -12,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import private_cache, subprocess_env
 
 from hmc_jax.campaign.run import run_campaign
 from hmc_jax.errors import CampaignError
 from hmc_jax.cli import main
 
 TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -90,14 +89,14 @@ def test_nonempty_foreign_folder_is_refused(tmp_path):
 
 
 @pytest.mark.timeout(900)
+@pytest.mark.xdist_group("processes")
 def test_killed_campaign_resumes_without_loss_or_duplicates(campaign, tmp_path):
     """Kill the CLI after its first chunk, rerun the same command: every draw exactly
     once, and the rows equal those of an uninterrupted run with the same chunk size
     (each draw runs at the same batch size and position: the same arithmetic)."""
     _, full = campaign
     out = tmp_path / "killed"
-    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla"),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    env = subprocess_env(private_cache(tmp_path / "xla"))  # SIGKILLed: its own cache
     cmd = [sys.executable, "-m", "hmc_jax.cli", "campaign", str(TINY), "--out", str(out),
            "--quiet"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -141,3 +140,85 @@ def test_a_chunk_that_raises_is_recorded_as_data(monkeypatch):
     assert rows["error"].tolist() == ["FloatingPointError: planted failure"] * 2
     np.testing.assert_array_equal(rows["kye"], table["kye"].iloc[4:6])
     assert records.ROW_STATUS.message(records.ERROR).startswith("the chunk holding")
+
+
+# ----------------------------------------------------------------------------- issue 18
+def test_trajectories_come_from_the_batch_their_row_came_from(campaign):
+    """--trajectories are recorded in the chunk tasks (on the workers under Dask), by the
+    draw's own chunk run again with the recording program: the same batch size and
+    position, so a stored trajectory's largest commanded deflections are its row's to
+    1e-9 (what a replay guarantees). Before, the driver reran each draw as a batch of
+    one afterwards, which agrees only to about 1e-5 rad (3e-5 of 20°)."""
+    out, df = campaign
+    rows = df.set_index("draw")
+    for i in (0, 1, 4):
+        tr = pd.read_parquet(out / "trajectories" / f"draw-{i:06d}.parquet")
+        for s in ("de", "da", "dr"):
+            np.testing.assert_allclose(tr[f"{s}_cmd_deg"].abs().max(),
+                                       rows.loc[i, f"max_abs_{s}_deg"], rtol=1e-9, atol=0)
+
+
+def test_trajectories_asked_for_after_the_campaign_are_recorded_alone(campaign, tmp_path):
+    """The same command with another --trajectories on a complete folder records the new
+    draws' chunks only (no row is recomputed, the table stays as it was)."""
+    import shutil
+    src, df = campaign
+    out = tmp_path / "c"
+    shutil.copytree(src, out, ignore=shutil.ignore_patterns("report", "replay", "compare"))
+    run_campaign(TINY, out, progress=False, trajectories=[0, 1, 3, 4])
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "draws.parquet"), df, check_exact=True)
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["runs"][-1]["draws_run"] == 0 and man["status"] == "complete"
+    assert sorted(p.name for p in (out / "trajectories").iterdir()) == [
+        f"draw-{i:06d}.parquet" for i in (0, 1, 3, 4)]
+    tr = pd.read_parquet(out / "trajectories" / "draw-000003.parquet")
+    np.testing.assert_allclose(tr["de_cmd_deg"].abs().max(),
+                               df.set_index("draw").loc[3, "max_abs_de_deg"], rtol=1e-9)
+
+
+def test_the_chunk_size_is_written_once_in_the_manifest(campaign):
+    man = json.loads((campaign[0] / "manifest.json").read_text())
+    assert man["identity"]["chunk"] == 2 and "chunk" not in man
+
+
+def test_a_plan_of_the_largest_campaign_costs_nothing_until_it_runs():
+    """mc and sobol sample each chunk alone: a plan of MAX_DRAWS draws is made lazily
+    (its chunks are ranges made when asked for), and the last chunk's rows are sampled
+    without the others (row i depends only on the campaign and i)."""
+    import itertools
+    from hmc_jax.campaign import draws, plan
+    from hmc_jax.study import MAX_DRAWS, load
+    p = plan.Plan(MAX_DRAWS, 250)
+    first = list(itertools.islice(p.todo(set()), 2))
+    assert first == [range(0, 250), range(250, 500)]
+    last = p.chunk_of(MAX_DRAWS - 1)
+    assert last == range(MAX_DRAWS - MAX_DRAWS % 250, MAX_DRAWS)
+    st = load(TINY)
+    tail = draws.sample(st, last, seed=7, total=MAX_DRAWS)
+    assert tail["draw"].tolist() == list(last)
+    alone = draws.sample(st, [MAX_DRAWS - 1], seed=7, total=MAX_DRAWS)
+    pd.testing.assert_frame_equal(tail.iloc[[-1]].reset_index(drop=True), alone)
+
+
+@pytest.mark.parametrize("sampler,draws_", [("lhs", 2 ** 30), ("saltelli", 5 * 2 ** 27)])
+def test_a_whole_design_that_cannot_be_held_is_refused_up_front(tmp_path, capsys, sampler,
+                                                                draws_):
+    """lhs and saltelli build their whole design in memory: a draw count whose design
+    exceeds MAX_DESIGN_VALUES is refused before anything is written, naming --draws, the
+    value and the largest feasible one (before, it was accepted and ended in a
+    MemoryError after the folder was written)."""
+    from hmc_jax.campaign.sampling import MAX_DESIGN_VALUES, max_design_draws
+    study = tmp_path / "s.toml"
+    study.write_text(TINY.read_text().replace('sampler = "mc"', f'sampler = "{sampler}"'))
+    rc = main(["campaign", str(study), "--out", str(tmp_path / "o"), "--quiet",
+               "--draws", str(draws_)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    most = max_design_draws(sampler, 3)
+    assert most * 3 <= MAX_DESIGN_VALUES < (most + 5) * 3
+    assert f"--draws = {draws_}" in err and f"at most {most} draws" in err and "'mc'" in err
+    assert not (tmp_path / "o").exists()
+    # the largest feasible count passes the same check
+    from hmc_jax.campaign.run import check_arguments
+    from hmc_jax.study import load
+    check_arguments(load(study), most, 256, 0, [])

@@ -28,7 +28,8 @@ from hmc_jax.cli import main  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
-pytestmark = pytest.mark.timeout(1200)
+# one xdist group with the other tests that start and time their own processes
+pytestmark = [pytest.mark.timeout(1200), pytest.mark.xdist_group("processes")]
 
 
 @pytest.fixture(scope="module")
@@ -52,10 +53,17 @@ def _chunks_record(out: Path) -> list[dict]:
 
 
 def test_two_workers_give_the_in_process_rows(tiny_campaign, tmp_path, capsys, cache):
+    """The rows of --workers 2 are the in-process rows, bitwise; the workers compile into
+    the --compile-cache folder (cold here: the module's folder starts empty); and the
+    caller's Dask configuration is left as it was (the executor sets spawn and its
+    retries for its own cluster only, in a context)."""
+    import dask
     ref, full = tiny_campaign
     out = tmp_path / "c"
-    rc = main(["campaign", str(TINY), "--out", str(out), "--workers", "2", "--quiet",
-               "--compile-cache", str(cache)])
+    with dask.config.set({"distributed.scheduler.allowed-failures": 7}):
+        rc = main(["campaign", str(TINY), "--out", str(out), "--workers", "2", "--quiet",
+                   "--compile-cache", str(cache)])
+        assert dask.config.get("distributed.scheduler.allowed-failures") == 7
     assert rc == 0, capsys.readouterr().err
     _same_rows(out, full)
     run = json.loads((out / "manifest.json").read_text())["runs"][-1]
@@ -73,9 +81,12 @@ def test_a_worker_killed_mid_task_costs_only_its_task(tiny_campaign, tmp_path):
     from distributed import Client, LocalCluster
     _, full = tiny_campaign
     out = tmp_path / "c"
+    # the kill must land inside the task: a cold compile (about a minute), so these
+    # workers get an empty compilation cache, not the session's
     with dask.config.set({"distributed.worker.multiprocessing-method": "spawn"}):
         cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=50)
+                               dashboard_address=None, silence_logs=50,
+                               env={"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "cold")})
     client = Client(cluster)
     try:
         pids = client.run(os.getpid)
@@ -106,6 +117,44 @@ def test_a_worker_killed_mid_task_costs_only_its_task(tiny_campaign, tmp_path):
     finally:
         client.close()
         cluster.close()
+
+
+def test_a_task_that_kills_every_worker_is_lost_and_the_campaign_resumes(tiny_campaign,
+                                                                        tmp_path, env, cache):
+    """The path "task lost after the retries → exit 1, resumable": a worker preload makes
+    every worker that starts the chunk of draws 2-3 SIGKILL itself. The scheduler gives
+    the task up after ``allowed-failures`` dead workers (the executor sets 2: three
+    deaths); the command exits 1 naming the lost draws, stores the other chunks, writes
+    no draws table and says the same command runs them; rerun in this process, the
+    campaign ends with the reference rows."""
+    _, full = tiny_campaign
+    pre = tmp_path / "die_on_draw_2.py"
+    pre.write_text(
+        "import os, signal\n"
+        "from hmc_jax.campaign import plan\n"
+        "_real = plan.run_chunk_task\n"
+        "def run_chunk_task(*args, **kw):\n"
+        "    if 2 in kw['ids']:\n"
+        "        os.kill(os.getpid(), signal.SIGKILL)\n"
+        "    return _real(*args, **kw)\n"
+        "plan.run_chunk_task = run_chunk_task\n")
+    out = tmp_path / "c"
+    cmd = [sys.executable, "-m", "hmc_jax.cli", "campaign", str(TINY), "--out", str(out),
+           "--quiet", "--compile-cache", str(cache)]
+    res = subprocess.run(cmd + ["--workers", "1"], capture_output=True, text=True, timeout=600,
+                         env=dict(env, DASK_DISTRIBUTED__WORKER__PRELOAD=json.dumps([str(pre)])))
+    assert res.returncode == 1, res.stderr
+    assert "Traceback" not in res.stderr
+    errors = [ln for ln in res.stderr.splitlines() if ln.startswith("hmc-jax: error: ")]
+    assert len(errors) == 1, res.stderr
+    assert "draws 2..3" in errors[0] and "the same command runs them" in errors[0]
+    assert sorted(p.name for p in (out / "chunks").glob("draws-*.parquet")) == [
+        "draws-000000-000001.parquet", "draws-000004-000005.parquet"]
+    assert not (out / "draws.parquet").exists()
+    assert json.loads((out / "manifest.json").read_text())["status"] == "incomplete"
+    assert main(cmd[3:]) == 0  # the same command, in this process and without the preload
+    _same_rows(out, full)
+    assert [r["first"] for r in _chunks_record(out)] == [2]  # only the lost chunk reran
 
 
 def _wait_for_chunk(out: Path, proc, timeout=600):

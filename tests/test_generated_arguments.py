@@ -51,20 +51,20 @@ def _one_line(err: str):
     assert "Traceback" not in err
 
 
-def _stub_draw(study, table, i, seed, batch_size=1, batch_index=0):
-    return _stub_chunk(study, table, [i], 1, seed, None), pd.DataFrame({"t_s": [0.0]})
+def _stub_trajectories(study, table, ids, size, seed, want, setup=None):
+    return {i: pd.DataFrame({"t_s": [0.0]}) for i in want}
 
 
 @contextlib.contextmanager
 def _stub_engine():
     # not a module fixture: the session's tiny_campaign must be built by the real engine
     from hmc_jax.campaign import chunks
-    real = chunks.run_chunk, chunks.run_draw
-    chunks.run_chunk, chunks.run_draw = _stub_chunk, _stub_draw
+    real = chunks.run_chunk, chunks.run_trajectories
+    chunks.run_chunk, chunks.run_trajectories = _stub_chunk, _stub_trajectories
     try:
         yield
     finally:
-        chunks.run_chunk, chunks.run_draw = real
+        chunks.run_chunk, chunks.run_trajectories = real
 
 
 @settings(max_examples=150, deadline=None, derandomize=True, database=None,

@@ -1,5 +1,6 @@
-"""Running draws through the batched engine: a chunk of a campaign → its table rows, and
-one draw rerun alone with its per-step trajectory.
+"""Running draws through the batched engine: a chunk of a campaign → its table rows (and
+the per-step trajectories of some of its draws), and one draw rerun alone with its
+per-step trajectory.
 
 A chunk's inputs are built column-wise from the draw table in one call
 (:func:`hmc_jax.campaign.draws.engine_draws`), padded to the chunk size so every chunk
@@ -54,6 +55,22 @@ def run_chunk(study: Study, table: pd.DataFrame, ids: Sequence[int], size: int, 
     return pd.concat([rows.iloc[:, :2], params, rows.iloc[:, 2:]], axis=1)
 
 
+def run_trajectories(study: Study, table: pd.DataFrame, ids: Sequence[int], size: int,
+                     seed: int, want: Sequence[int], setup: EngineSetup | None = None
+                     ) -> dict[int, pd.DataFrame]:
+    """The per-step trajectories of draws ``want`` (a subset of ``ids``), each from its
+    chunk's own batch: ``ids`` padded to ``size`` as :func:`run_chunk` pads them, run by
+    the recording program (``setup``, default ``engine_setup(study, record=True)``), so
+    every draw runs at the batch size and position its row came from and its trajectory
+    agrees with its row as a replay does (to 1e-9, :mod:`hmc_jax.analysis.replay`)."""
+    setup = engine_setup(study, record=True) if setup is None else setup
+    padded = list(ids) + [ids[0]] * (size - len(ids))
+    batch = draws.engine_draws(study, _rows_of(table, padded), seed)
+    out = _host(engine.run_jit(setup.config, setup.controls, batch))
+    pos = {d: j for j, d in enumerate(ids)}
+    return {int(i): _trajectory(study, out, batch, pos[i]) for i in want}
+
+
 def run_draw(study: Study, table: pd.DataFrame, i: int, seed: int, batch_size: int = 1,
              batch_index: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Rerun draw ``i``: ``(its record row, its per-step trajectory)``.
@@ -70,9 +87,14 @@ def run_draw(study: Study, table: pd.DataFrame, i: int, seed: int, batch_size: i
     out = _host(engine.run_jit(setup.config, setup.controls, batch))
     j = batch_index
     row = records.outcome_rows(_element(out, j), study, np.asarray([i]))
+    return row, _trajectory(study, out, batch, j)
+
+
+def _trajectory(study: Study, out: engine.Outcome, batch, j: int) -> pd.DataFrame:
+    """The per-step table of element ``j`` of a recorded batch outcome."""
     rec = {k: v[:, j] for k, v in out.trajectory.items()}
     chans = study.channels
-    traj = trajectory.frame(
+    return trajectory.frame(
         rec["t_s"], rec["angles"], rec["rates"], rec["delta_cmd"], rec["delta"],
         np.asarray(batch.command[j]),
         theta={ch: rec["theta"][:, c] for c, ch in enumerate(chans)},
@@ -80,7 +102,6 @@ def run_draw(study: Study, table: pd.DataFrame, i: int, seed: int, batch_size: i
         uc={ch: rec["uc"][:, c] for c, ch in enumerate(chans)},
         extra={ch: {"certified": rec["certified"][:, c], "solved": rec["solved"][:, c]}
                for c, ch in enumerate(chans)})
-    return row, traj
 
 
 def _element(out: engine.Outcome, j: int) -> engine.Outcome:

@@ -42,15 +42,21 @@ class ChunkLost(RuntimeError):
 
 
 class InProcess:
-    """Run the tasks here, one after another."""
+    """Run the tasks here, one after another (with the tasks' compilation cache for the
+    executor's lifetime only: the caller's process gets its own setting back)."""
 
     name = "in-process"
     workers = 1
 
+    def __init__(self, compile_cache: str | None = None):
+        self._scope = plan_mod.compile_cache_scope(compile_cache)
+
     def __enter__(self):
+        self._scope.__enter__()
         return self
 
     def __exit__(self, *exc):
+        self._scope.__exit__(*exc)
         return False
 
     def map(self, tasks: Iterable[dict]) -> Iterator[dict]:
@@ -76,6 +82,7 @@ class DaskExecutor:
         self._n, self._address, self.client = workers, address, client
         self._own_client = client is None
         self.cluster = None
+        self._config = None  # the dask.config.set context held while the executor runs
 
     # ------------------------------------------------------------------ lifetime
     def __enter__(self):
@@ -86,9 +93,12 @@ class DaskExecutor:
             raise CampaignError("--workers / --scheduler need Dask: pip install "
                                 "'hmc_jax[dask]' (dask[distributed])") from None
         if self.client is None:
-            # spawn, never fork: JAX is imported here, and a forked JAX deadlocks
-            dask.config.set({"distributed.worker.multiprocessing-method": "spawn",
-                             "distributed.scheduler.allowed-failures": RETRIES})
+            # spawn, never fork: JAX is imported here, and a forked JAX deadlocks. Set for
+            # this executor's lifetime only (undone in __exit__), so a library caller's
+            # process keeps its own Dask configuration.
+            self._config = dask.config.set({
+                "distributed.worker.multiprocessing-method": "spawn",
+                "distributed.scheduler.allowed-failures": RETRIES})
             if self._n is not None:
                 interrupt.on_stop(_kill_children)
                 self.cluster = LocalCluster(n_workers=self._n, threads_per_worker=1,
@@ -105,10 +115,15 @@ class DaskExecutor:
         return self
 
     def __exit__(self, *exc):
-        if self._own_client and self.client is not None:
-            self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
+        try:
+            if self._own_client and self.client is not None:
+                self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
+        finally:
+            if self._config is not None:
+                self._config.__exit__(None, None, None)
+                self._config = None
         return False
 
     @property
@@ -189,10 +204,11 @@ def _kill_children() -> None:
         pass
 
 
-def executor(workers: int | None = None, scheduler: str | None = None, client=None):
+def executor(workers: int | None = None, scheduler: str | None = None, client=None,
+             compile_cache: str | None = None):
     """The executor the arguments ask for (in-process if none)."""
     if workers is None and scheduler is None and client is None:
-        return InProcess()
+        return InProcess(compile_cache)
     return DaskExecutor(workers=workers, address=scheduler, client=client)
 
 

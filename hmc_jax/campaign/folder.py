@@ -57,8 +57,8 @@ import pandas as pd
 
 from .. import __version__
 from ..errors import CampaignError, HmcError
-from ..files import check_output_folder, is_temporary, remove_stale_temporaries, write_atomic, \
-    write_json
+from ..files import check_output_folder, is_temporary, remove_stale_temporaries, write_json, \
+    write_text
 from ..study import Study, load
 
 MANIFEST, STUDY, TABLE, LOCK = "manifest.json", "study.toml", "draws.parquet", ".lock"
@@ -274,7 +274,7 @@ def lock(out: Path, command: str):
 
 
 @contextlib.contextmanager
-def open_campaign(out: Path, ident: dict, study_text: bytes, command: str):
+def open_campaign(out: Path, ident: dict, study_text: str, command: str):
     """Open ``out`` for writing the campaign ``ident``: yields ``(manifest or None, done)``.
 
     Holds the lock for the block, removes stale temporaries, refuses a folder of another
@@ -302,7 +302,7 @@ def open_campaign(out: Path, ident: dict, study_text: bytes, command: str):
                 write_json(out / MANIFEST, {"identity": ident, "status": "created",
                                             "created": time.strftime("%Y-%m-%dT%H:%M:%S")})
             if old is None or not (out / STUDY).exists():
-                write_atomic(out / STUDY, lambda tmp: tmp.write_bytes(study_text))
+                write_text(out / STUDY, study_text)
             (out / CHUNKS).mkdir(exist_ok=True)
             yield old, done
     except CampaignError:

@@ -3,15 +3,18 @@
 The driver: validate the arguments, start the executor (:mod:`hmc_jax.campaign.executors`:
 this process, or Dask workers), open (or resume) the folder
 (:mod:`hmc_jax.campaign.folder`), send the chunks of the plan that no chunk file holds
-(:mod:`hmc_jax.campaign.plan`: each task samples its own rows and runs them), write each
-chunk's rows as it comes back, then the whole table, the asked-for trajectories and
-the manifest's totals (with which worker ran each chunk and how long it took). The
-driver alone writes the folder: workers need no shared file system.
+(:mod:`hmc_jax.campaign.plan`: each task samples its own rows and runs them, and records
+the trajectories asked for among its draws), write each chunk's rows and trajectories as
+they come back, then the whole table and the manifest's totals (with which worker ran
+each chunk and how long it took). The driver alone writes the folder: workers need no
+shared file system.
 """
 from __future__ import annotations
 
+import itertools
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -19,11 +22,10 @@ import pandas as pd
 
 from ..errors import CampaignError, CampaignIncomplete, SamplingError
 from ..files import write_json, write_parquet
-from ..study import MAX_DRAWS, Study, load
-from . import chunks, executors, folder
-from .draws import sample
+from ..study import MAX_DRAWS, Study, loads, read_text
+from . import executors, folder
 from .plan import Plan
-from .sampling import saltelli_base
+from .sampling import check_design_size, saltelli_base
 
 
 def check_arguments(study: Study, draws: int | None, chunk: int | None, seed: int | None,
@@ -47,12 +49,13 @@ def check_arguments(study: Study, draws: int | None, chunk: int | None, seed: in
             f"study {study.study.name!r} has no random dispersion (a [dispersions] entry "
             "with dist 'uniform', 'normal', ...) and no measurement noise: every draw would "
             "be the same flight; run it once with hmc-jax run, or add a dispersion")
-    if camp.sampler == "saltelli":
-        d = len(study.dispersions.random_names())
-        try:
+    d = len(study.dispersions.random_names())
+    try:
+        if camp.sampler == "saltelli":
             saltelli_base(d, n)
-        except SamplingError as exc:
-            raise CampaignError(str(exc).replace("campaign.draws", "--draws")) from None
+        check_design_size(camp.sampler, d, n, "--draws")
+    except SamplingError as exc:
+        raise CampaignError(str(exc).replace("campaign.draws", "--draws")) from None
     traj = list(trajectories)
     for i in traj:
         if isinstance(i, bool) or not isinstance(i, int):
@@ -86,41 +89,82 @@ def run_campaign(study_path: str | Path, out: str | Path, *, draws: int | None =
     chunk files: CampaignError before anything is written (:mod:`hmc_jax.campaign.folder`).
     """
     study_path, out = Path(study_path), Path(out)
-    study = load(study_path)
+    # read once: the text the tasks parse is the text whose parse is checked here
+    text = read_text(study_path)
+    study = loads(text, str(study_path))
     n, size, seed, trajectories = check_arguments(study, draws, chunk, seed, trajectories)
     ident = folder.identity(study, n, seed, study.campaign.sampler, study.lmi.resolve, size)
-    study_bytes = study_path.read_bytes()
     cache = None if compile_cache is None else str(Path(compile_cache).resolve())
-    with executors.executor(workers, scheduler, client) as ex, \
-            folder.open_campaign(out, ident, study_bytes, folder.command_line()) as (old, done):
-        return _run(study, study_path, study_bytes.decode("utf-8-sig"), out, ident, old, done,
-                    n, size, seed, trajectories, progress, ex, cache)
+    with executors.executor(workers, scheduler, client, cache) as ex, \
+            folder.open_campaign(out, ident, text, folder.command_line()) as (old, done):
+        return _run(_Context(study=study, study_path=study_path, study_text=text, out=out,
+                             ident=ident, old=old, done=frozenset(done), plan=Plan(n, size),
+                             seed=seed, trajectories=tuple(trajectories), executor=ex,
+                             compile_cache=cache), progress)
 
 
-def _run(study, study_path, study_text, out, ident, old, done, n, size, seed, trajectories,
-         progress, ex, cache):
-    manifest = {"identity": ident, "study_file": str(study_path), "chunk": size,
+@dataclass(frozen=True)
+class _Context:
+    """One campaign run: what the driver opened and decided before the first chunk."""
+
+    study: Study
+    study_path: Path
+    study_text: str           # the text every task parses (hashes to ident's study)
+    out: Path                 # the opened, locked folder
+    ident: dict               # folder.identity(...): the chunk size lives here only
+    old: dict | None          # the manifest found (a resume), or None
+    done: frozenset[int]      # draws the chunk files hold
+    plan: Plan
+    seed: int
+    trajectories: tuple[int, ...]
+    executor: object          # executors.InProcess or DaskExecutor
+    compile_cache: str | None
+
+    def task(self, ids: range, rows: bool = True) -> dict:
+        """The arguments of :func:`hmc_jax.campaign.plan.run_chunk_task` for chunk ``ids``."""
+        want = tuple(i for i in self.trajectories if i in ids
+                     and not folder.trajectory_path(self.out, i).exists())
+        return {"study_text": self.study_text, "seed": self.seed, "draws": self.plan.draws,
+                "ids": list(ids), "size": self.plan.size, "compile_cache": self.compile_cache,
+                "trajectories": want, "rows": rows}
+
+
+def _run(ctx: _Context, progress: bool) -> Path:
+    out, n, study = ctx.out, ctx.plan.draws, ctx.study
+    manifest = {"identity": ctx.ident, "study_file": str(ctx.study_path),
                 "versions": folder.versions(), "git_revision": folder.git_revision(),
                 "status": "running", "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                "runs": (old or {}).get("runs", [])}
+                "runs": (ctx.old or {}).get("runs", [])}
     write_json(out / folder.MANIFEST, manifest)
 
-    todo = Plan(n, size).todo(done)
-    tasks = ({"study_text": study_text, "seed": seed, "draws": n, "ids": ids, "size": size,
-              "compile_cache": cache} for ids in todo)
+    todo = ctx.plan.todo(ctx.done)
+    # trajectories asked for in chunks an earlier run stored without them: recorded only
+    stored = sorted({ctx.plan.chunk_of(i).start for i in ctx.trajectories
+                     if ctx.done.issuperset(ctx.plan.chunk_of(i))
+                     and not folder.trajectory_path(out, i).exists()})
+    tasks = itertools.chain((ctx.task(ids) for ids in todo),
+                            (ctx.task(ctx.plan.chunk_of(a), rows=False) for a in stored))
     t_run = time.perf_counter()
     record: list[dict] = []
     lost: list[executors.ChunkLost] = []
+    traj_errors: dict[int, str] = {}
     bar = None
-    if progress and todo:
+    if progress and len(ctx.done) < n:
         from tqdm import tqdm
-        bar = tqdm(total=n, initial=len(done), unit="draw", desc=study.study.name,
+        bar = tqdm(total=n, initial=len(ctx.done), unit="draw", desc=study.study.name,
                    file=sys.stderr, smoothing=0.1)
-    for res in ex.map(tasks):
+    for res in ctx.executor.map(tasks):
         if "lost" in res:
             lost.append(res["lost"])
             continue
         ids = res["ids"]
+        if res.get("trajectories"):
+            (out / folder.TRAJECTORIES).mkdir(exist_ok=True)
+            for i, traj in res["trajectories"].items():
+                write_parquet(folder.trajectory_path(out, i), traj)
+        traj_errors.update(res.get("trajectory_errors") or {})
+        if res["rows"] is None:  # a stored chunk's trajectories only
+            continue
         write_parquet(folder.chunk_path(out, ids), res["rows"])
         record.append({"first": ids[0], "last": ids[-1], "worker": res["worker"],
                        "host": res["host"], "pid": res["pid"], "seconds": res["seconds"],
@@ -131,12 +175,14 @@ def _run(study, study_path, study_text, out, ident, old, done, n, size, seed, tr
         bar.close()
     run_info = {"draws_run": sum(r["last"] - r["first"] + 1 for r in record),
                 "seconds": time.perf_counter() - t_run,
-                "executor": {"kind": ex.name, "workers": ex.workers,
-                             "compile_cache": cache},
+                "executor": {"kind": ctx.executor.name, "workers": ctx.executor.workers,
+                             "compile_cache": ctx.compile_cache},
                 "chunks": sorted(record, key=lambda r: r["first"]),
                 # the first task of each process paid its compile (or cache load)
                 "first_chunk_s_per_process": {f"{r['host']}:{r['pid']}": r["seconds"]
                                               for r in record if r["first_in_process"]}}
+    if traj_errors:
+        run_info["trajectory_errors"] = {str(i): m for i, m in sorted(traj_errors.items())}
     manifest["runs"].append(run_info)
     if lost:
         manifest["status"] = "incomplete"
@@ -151,13 +197,6 @@ def _run(study, study_path, study_text, out, ident, old, done, n, size, seed, tr
     if len(allrows) != n or allrows["draw"].duplicated().any():
         raise RuntimeError(f"campaign {out}: {len(allrows)} rows for {n} draws")  # a bug
     write_parquet(out / folder.TABLE, allrows)
-    if trajectories:
-        (out / folder.TRAJECTORIES).mkdir(exist_ok=True)
-        for i in trajectories:
-            p = folder.trajectory_path(out, i)
-            if not p.exists():  # written whole by an earlier, interrupted run
-                table = sample(study, [i], seed=seed, total=n)
-                write_parquet(p, chunks.run_draw(study, table, i, seed)[1])
     C = len(study.channels)
     channel_steps = n * study.n_steps * C
     manifest.update(status="complete", finished=time.strftime("%Y-%m-%dT%H:%M:%S"),

@@ -85,8 +85,39 @@ def sobol_points(seed: int, draws: np.ndarray, d: int) -> np.ndarray:
     return out
 
 
+#: ``lhs`` and ``saltelli`` build their whole design (draws × d float64 values) in
+#: memory before any row is taken from it; ``mc`` and ``sobol`` compute a chunk's rows
+#: alone and are bounded only by ``MAX_DRAWS``. 2**27 values is 1 GiB.
+MAX_DESIGN_VALUES = 2 ** 27
+#: samplers that hold their whole design in memory
+WHOLE_DESIGN = ("lhs", "saltelli")
+
+
+def max_design_draws(sampler: str, d: int) -> int | None:
+    """The largest draw count whose ``sampler`` design of ``d`` columns fits in
+    :data:`MAX_DESIGN_VALUES` (a multiple of d + 2 for ``saltelli``); None when the
+    sampler computes each chunk's rows alone (no design held)."""
+    if sampler not in WHOLE_DESIGN:
+        return None
+    most = MAX_DESIGN_VALUES // max(d, 1)
+    return most - most % (d + 2) if sampler == "saltelli" else most
+
+
+def check_design_size(sampler: str, d: int, total: int, what: str = "campaign.draws") -> None:
+    """SamplingError naming ``what`` if the whole design of ``total`` draws cannot be held."""
+    most = max_design_draws(sampler, d)
+    if most is not None and total > most:
+        raise SamplingError(
+            f"{what} = {total!r}: the {sampler!r} sampler builds its whole design in memory "
+            f"({total} draws × {d} dispersed parameters × 8 bytes = "
+            f"{total * d * 8 / 2 ** 30:.1f} GiB); at most {most} draws with d = {d} (a design "
+            f"of at most {MAX_DESIGN_VALUES} values); use 'mc' or 'sobol', which sample each "
+            "chunk alone, for more")
+
+
 @functools.lru_cache(maxsize=2)
 def _lhs_design(seed: int, d: int, total: int) -> np.ndarray:
+    check_design_size("lhs", d, total)
     design = qmc.LatinHypercube(d, rng=seed).random(total)
     design.setflags(write=False)
     return design
@@ -112,6 +143,7 @@ def saltelli_base(d: int, total: int) -> int:
 def _saltelli_design(seed: int, d: int, total: int) -> np.ndarray:
     from SALib.sample import sobol as salib_sobol
     N = saltelli_base(d, total)
+    check_design_size("saltelli", d, total)
     problem = {"num_vars": d, "names": [f"u{j}" for j in range(d)], "bounds": [[0.0, 1.0]] * d}
     with warnings.catch_warnings():  # N not a power of 2: SALib warns, the design stays valid
         warnings.filterwarnings("ignore", message="Convergence properties")
