@@ -1,8 +1,12 @@
 """hmc_jax: Monte Carlo robustness analysis of characteristic-model-based robust MPC
 for hypersonic reentry vehicles (Zhang, Sun & Pan 2017; docs/paper-reading.md).
 
-Sub-packages, in the order data flows through them (each imports only from those
-above it, plus ``errors``, ``enums``, ``files``):
+Sub-packages, in the order data flows through them: study → models → lmi → loops →
+campaign → analysis → robust → cli. Each imports only stages before it (plus
+``errors``, ``enums``, ``files``, ``interrupt``), with one exception: ``study`` reads the
+two constant tables of ``models`` (``channels``, ``params``) it validates against, and
+``models`` and ``lmi`` import no stage. Each package's docstring says what it may import;
+tests/test_layers.py checks it and this map against the tree.
 
 - ``study``        a study file (TOML) → validated, immutable configuration
     ``study/_schema``  the declarative validator (keys, types, bounds, messages)
@@ -18,6 +22,10 @@ above it, plus ``errors``, ``enums``, ``files``):
 - ``lmi``          the mixed H2/H∞ LMI MPC step, certified: cvxpy + Clarabel reference
                    and the jittable JAX interior-point backend (public surface in
                    ``lmi/__init__``; ``lmi.pieces`` for benchmarks)
+    ``_blocks`` the LMI matrices (one definition) · ``_validate`` inputs · ``_scaling``
+    · ``_api`` ``robust_gain`` · ``_cvxpy`` the reference (DPP) · ``_result`` statuses
+    and certificates · ``_jax_problem``, ``_jax_linalg``, ``_jax_ipm``, ``_jax_batch``,
+    ``_jax_api`` the JAX interior point · ``_jax_track`` path following across steps
 - ``loops``        the two closed loops and what they share
     ``settings`` study → radian settings of both loops · ``controller`` one channel's
     step (reference) · ``reference`` the single-run loop (Python, cvxpy) ·

@@ -18,6 +18,10 @@ jittable, vmappable JAX backend (:class:`JaxLMIResult`, :class:`WarmStart`,
 
 The pieces of one interior-point iteration, for benchmarks that time them, are
 :mod:`hmc_jax.lmi.pieces`. See docs/lmi.md.
+
+Stage 3 of study → models → lmi → loops → campaign → analysis → robust → cli: a problem
+comes in as arrays, so it imports only ``errors`` and ``enums``; never ``study``,
+``models`` or a later stage.
 """
 from ._api import BACKENDS, normalised_problem, robust_gain
 from ._blocks import LMIData, lmi_blocks, symmetrise

@@ -8,5 +8,9 @@ robustness margin (docs/rare-events.md).
   normal coordinates, and the scaled study of ``[dispersions] scale``;
 - :mod:`.evaluate` — points of those spaces → table rows through the batched engine;
 - :mod:`.search`, :mod:`.rare`, :mod:`.margin` — the ``hmc-jax search``, ``rare`` and
-  ``margin`` commands.
+  ``margin`` commands; :mod:`.output` — their folders.
+
+Stage 7 of study → models → lmi → loops → campaign → analysis → robust → cli. Imports
+``study``, ``loops``, ``campaign``, ``analysis`` (and ``errors``, ``files``); never
+``cli``.
 """

@@ -9,6 +9,11 @@ Monte Carlo campaigns add ``[campaign]`` (sampler, seed, draws, chunk), ``[lmi]`
 batched engine re-solves) and ``[dispersions.NAME]`` tables (docs/dispersions.md).
 
 Every key, its default and meaning: ``hmc-jax keys`` (or :func:`describe`).
+
+Stage 1 of study → models → lmi → loops → campaign → analysis → robust → cli. Imports
+only ``errors`` and two constant tables of ``models`` (``channels``: the channel layout;
+``params``: the paper's coefficient ranges), against which a study is validated; never
+a model's numerics, ``lmi`` or any later stage.
 """
 from __future__ import annotations
 
