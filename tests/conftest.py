@@ -1,4 +1,21 @@
-"""Shared test configuration: every hmc_jax test runs in float64."""
+"""Shared test configuration: float64, one persistent XLA compilation cache for the whole
+session, and the session's tiny campaign.
+
+Compile once per suite (docs/testing.md): most of the suite's time used to be XLA
+compiling the same engine programs again in every test process. The first process of
+the session (pytest itself, or the xdist controller) makes one cache folder and puts
+it in ``JAX_COMPILATION_CACHE_DIR``, with a minimum compile time of 0, so every xdist
+worker and every process a test starts (``hmc-jax`` subprocesses, Dask workers) inherits
+it and loads a program another process compiled. A cache folder the caller set already
+is used as it is (and kept): ``JAX_COMPILATION_CACHE_DIR=~/.cache/hmc-jax-tests pytest``
+keeps the compiled programs between runs. Tests that need a cold compile (a signal
+during XLA's compile) or that SIGKILL processes while they may write the cache (a killed
+writer can leave a truncated entry) use :func:`private_cache`, never the shared folder.
+"""
+import os
+import shutil
+import tempfile
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
@@ -8,6 +25,48 @@ from pathlib import Path  # noqa: E402
 import pytest  # noqa: E402
 
 TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
+
+_OWNED: list[str] = []  # the cache folder this process made (removed at the end)
+
+
+def _session_cache() -> str:
+    path = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if not path:  # the first process of the session: xdist workers inherit the variable
+        path = tempfile.mkdtemp(prefix="hmc-jax-tests-xla-")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = path
+        _OWNED.append(path)
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    # jax was imported (and read the environment) above: set this process explicitly
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
+SESSION_CACHE = _session_cache()
+
+
+def pytest_unconfigure(config):
+    for path in _OWNED:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def private_cache(folder: Path) -> Path:
+    """A compilation cache folder of its own at ``folder``, holding what the session's
+    cache holds now (hard links: nothing copied, and a process killed while it writes
+    there cannot damage the session's entries, since JAX writes new files only)."""
+    shutil.copytree(SESSION_CACHE, folder, copy_function=os.link, dirs_exist_ok=True)
+    return folder
+
+
+def subprocess_env(cache: Path | None = None, **extra: str) -> dict:
+    """The environment of a process a test starts: this checkout importable, and the
+    session's compilation cache (or ``cache``) with every program cached."""
+    root = Path(__file__).resolve().parents[1]
+    return dict(os.environ, PYTHONPATH=str(root),
+                JAX_COMPILATION_CACHE_DIR=str(cache or SESSION_CACHE),
+                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", **extra)
 
 
 @pytest.fixture(scope="session")

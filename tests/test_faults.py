@@ -3,9 +3,9 @@ moments (the first seconds included) then resume until done, bit-identical rows;
 Ctrl-C and SIGTERM (exit 130 / 143, one line, never a crash, resumable); two processes
 on one folder; a full disk and a read-only folder on real tmpfs mounts (as root only).
 
-The processes share a JAX persistent compilation cache (one per test module), so each
-restart loads the engine instead of compiling it: the module's first campaign pays the
-compile. Every test here failed, or could not be written, before issue 10.
+The processes share a JAX persistent compilation cache (the module's own copy of the
+session's, tests/conftest.py), so each restart loads the engine instead of compiling
+it. Every test here failed, or could not be written, before issue 10.
 """
 from __future__ import annotations
 
@@ -20,17 +20,20 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from conftest import private_cache, subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
-pytestmark = pytest.mark.timeout(1800)
+# one xdist group with the other tests that start and time their own processes, so
+# they never run at the same time as each other (tests/conftest.py, docs/testing.md)
+pytestmark = [pytest.mark.timeout(1800), pytest.mark.xdist_group("processes")]
 
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    cache = tmp_path_factory.mktemp("xla")
-    return dict(os.environ, PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(cache),
-                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    # the processes are SIGKILLed at any moment, also while writing the cache: their own
+    # copy of the session's cache, never the shared one
+    return subprocess_env(private_cache(tmp_path_factory.mktemp("xla")))
 
 
 def _cmd(out, *extra):

@@ -15,22 +15,45 @@ import pytest
 
 from hmc_jax.cli import main
 
-# Six full runs of the reference path (cvxpy + Clarabel at every step) in one fixture:
-# measured 574 s for the whole suite before, but over the 600 s default on a loaded
-# 2-core machine (this stop), so the module gets its own limit.
+# Six full runs of the reference path (cvxpy + Clarabel at every step), each case run
+# through the command line once per process and shared by its tests. The cases are in
+# three xdist groups of about equal cost (case 4 has three channels), so `-n 2` runs
+# them on both cores; without xdist the groups simply run one after another. Measured
+# 467 s for the six on one core of a loaded 2-core machine, so the module has its own
+# limit.
 pytestmark = pytest.mark.timeout(1800)
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies" / "paper"
 NAMES = ["case1", "case2", "case3", "case4", "case3_measurement_noise", "case3_plain_ls"]
+GROUP = {"case4": "paper-case4", "case3": "paper-case3", "case3_plain_ls": "paper-case3",
+         "case1": "paper-small", "case2": "paper-small", "case3_measurement_noise": "paper-small"}
+
+
+def _in_group(*cases):
+    """A parameter (or a test's marks) pinned to the xdist group of its cases."""
+    groups = {GROUP[c] for c in cases}
+    assert len(groups) == 1, cases  # a test needing two groups would run a case twice
+    return pytest.mark.xdist_group(groups.pop())
+
+
+def _cases(*cases):
+    return [pytest.param(c, marks=_in_group(c)) for c in cases]
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    out = tmp_path_factory.mktemp("paper")
-    rc = main(["run", *(str(STUDIES / f"{n}.toml") for n in NAMES), "--out", str(out),
-               "--quiet"])
-    assert rc == 0
-    return {n: out / n for n in NAMES}
+    """``runs(name) -> folder`` of that case, run by ``hmc-jax run`` the first time a
+    test of this process asks for it."""
+    done: dict[str, Path] = {}
+
+    def get(name: str) -> Path:
+        if name not in done:
+            out = tmp_path_factory.mktemp(name)
+            rc = main(["run", str(STUDIES / f"{name}.toml"), "--out", str(out), "--quiet"])
+            assert rc == 0
+            done[name] = out
+        return done[name]
+    return get
 
 
 def _metrics(path: Path) -> dict:
@@ -43,9 +66,9 @@ REQUIRED = ["alpha_err_deg", "phi_err_deg", "beta_max_deg", "max_abs_de_deg", "m
             "saturated_steps", "identified"]
 
 
-@pytest.mark.parametrize("case", NAMES)
+@pytest.mark.parametrize("case", _cases(*NAMES))
 def test_outputs_written(runs, case):
-    d = runs[case]
+    d = runs(case)
     m = _metrics(d)
     for k in REQUIRED:
         assert k in m, k
@@ -60,9 +83,9 @@ def test_outputs_written(runs, case):
         (traj.alpha_deg - traj.alpha_cmd_deg)[traj.t_s >= m["settle_s"]].abs().max())
 
 
-@pytest.mark.parametrize("case", ["case1", "case2", "case3"])
+@pytest.mark.parametrize("case", _cases("case1", "case2", "case3"))
 def test_cases_1_to_3_meet_the_claims(runs, case):
-    m = _metrics(runs[case])
+    m = _metrics(runs(case))
     assert m["alpha_err_deg"] < 0.5
     assert m["max_abs_de_deg"] <= 30.0
     assert m["max_abs_wy_deg_s"] <= 60.0
@@ -72,8 +95,9 @@ def test_cases_1_to_3_meet_the_claims(runs, case):
     assert m["lmi_uncertified_steps"] < 0.05 * m["n_steps"]
 
 
+@_in_group("case4")
 def test_case4_meets_the_claims_on_the_nonlinear_plant(runs):
-    m = _metrics(runs["case4"])
+    m = _metrics(runs("case4"))
     assert m["alpha_err_deg"] < 0.5
     assert m["phi_err_deg"] < 0.5
     assert m["beta_max_after_settle_deg"] < 0.5
@@ -84,28 +108,31 @@ def test_case4_meets_the_claims_on_the_nonlinear_plant(runs):
     assert m["claims"]["all"]
 
 
+@_in_group("case3")
 def test_case3_identifies_within_the_a_priori_box(runs):
     """Case 3 identifies f1, f2, g online from noisy data; report how close they end."""
-    ident = _metrics(runs["case3"])["identified"]["alpha"]
+    ident = _metrics(runs("case3"))["identified"]["alpha"]
     assert abs(ident["f1"] + ident["f2"] - (ident["f1_true"] + ident["f2_true"])) < 0.02
     assert abs(ident["g"] - ident["g_true"]) / ident["g_true"] < 0.25
 
 
+@_in_group("case3_measurement_noise")
 def test_case3_measurement_noise_breaks_the_claims(runs):
     """Negative result: when the feedback sees the 0.1 deg² noise too (std 0.32°), the
     gain on ỹ(k) − ỹ(k−1) (about 50-60 per unit) turns it into deflection commands
     beyond 30°; the loop saturates and the paper's claims do not hold."""
-    m = _metrics(runs["case3_measurement_noise"])
+    m = _metrics(runs("case3_measurement_noise"))
     assert m["max_abs_de_deg"] > 30.0
     assert m["saturated_steps"] > 0
     assert not m["claims"]["all"]
 
 
+@_in_group("case3", "case3_plain_ls")
 def test_case3_plain_least_squares_fails_where_ago_succeeds(runs):
     """Ablation the paper never ran: the same noisy data, plain least squares on the raw
     rows instead of 1-AGO. Errors-in-variables bias sends the model far off and the loop
     breaks its constraints, while the AGO run (case3) meets them."""
-    plain, ago = _metrics(runs["case3_plain_ls"]), _metrics(runs["case3"])
+    plain, ago = _metrics(runs("case3_plain_ls")), _metrics(runs("case3"))
     assert ago["claims"]["all"]
     assert not plain["claims"]["all"]
     assert plain["alpha_err_deg"] > 10 * ago["alpha_err_deg"]
