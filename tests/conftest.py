@@ -63,8 +63,9 @@ def private_cache(folder: Path) -> Path:
 def subprocess_env(cache: Path | None = None, **extra: str) -> dict:
     """The environment of a process a test starts: this checkout importable, and the
     session's compilation cache (or ``cache``) with every program cached."""
-    root = Path(__file__).resolve().parents[1]
-    return dict(os.environ, PYTHONPATH=str(root),
+    root = str(Path(__file__).resolve().parents[1])
+    path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
+    return dict(os.environ, PYTHONPATH=path,
                 JAX_COMPILATION_CACHE_DIR=str(cache or SESSION_CACHE),
                 JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", **extra)
 

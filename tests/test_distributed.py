@@ -20,13 +20,13 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from conftest import subprocess_env
 
 pytest.importorskip("distributed")
 
 from hmc_jax.campaign.run import run_campaign  # noqa: E402
 from hmc_jax.cli import main  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
 # one xdist group with the other tests that start and time their own processes
 pytestmark = [pytest.mark.timeout(1200), pytest.mark.xdist_group("processes")]
@@ -39,7 +39,7 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def env():
-    return dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess_env()  # the session's compilation cache; --compile-cache overrides
 
 
 def _same_rows(out: Path, ref: pd.DataFrame):

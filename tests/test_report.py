@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import subprocess_env
 
 from hmc_jax.analysis import statistics as analysis
 from hmc_jax.analysis import report
@@ -104,7 +105,7 @@ def test_explore_notebook_runs_top_to_bottom(tiny_campaign, tmp_path, monkeypatc
     camp = tmp_path / "camp"
     shutil.copytree(out, camp)
     monkeypatch.setenv("HMC_CAMPAIGN", str(camp))
-    monkeypatch.setenv("PYTHONPATH", str(root))
+    monkeypatch.setenv("PYTHONPATH", subprocess_env()["PYTHONPATH"])
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
                             resources={"metadata": {"path": str(tmp_path)}}).execute()

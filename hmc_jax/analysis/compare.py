@@ -30,7 +30,6 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ..errors import AnalysisError
 from ..models.channels import MODEL_PARAMS
 from ..study.requirements import requirements
 from . import statistics as analysis
