@@ -70,6 +70,33 @@ def subprocess_env(cache: Path | None = None, **extra: str) -> dict:
                 JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", **extra)
 
 
+#: xdist groups sent to the workers first, longest first (measured, docs/testing.md):
+#: with ``--dist loadgroup`` a worker takes a whole group, so the long ones must not
+#: start last. The paper cases' groups are set in tests/test_paper_cases.py, the
+#: process-timing tests' ("processes") in their modules.
+FIRST = ("paper-case4", "processes", "paper-case3", "paper-small")
+#: modules whose tests share no costly fixture: their tests are spread over the workers
+#: one by one instead of running as one group
+SPREAD = ("test_studies.py", "test_generated_bad_input.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under xdist (``-n``, ``--dist loadgroup``): a test without a group of its own runs
+    in its module's group, so a module's module-scoped fixtures are built once, on one
+    worker; then the long groups go first. Without xdist the order is unchanged."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:  # xdist's workers collect for its scheduler
+        return
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None and item.path.name not in SPREAD:
+            item.add_marker(pytest.mark.xdist_group(item.path.name))
+
+    def rank(item):
+        mark = item.get_closest_marker("xdist_group")
+        name = mark.args[0] if mark and mark.args else mark.kwargs.get("name") if mark else ""
+        return FIRST.index(name) if name in FIRST else len(FIRST)
+    items.sort(key=rank)  # stable: each group keeps its own order
+
+
 @pytest.fixture(scope="session")
 def tiny_campaign(tmp_path_factory):
     """The 6-draw campaign of tests/data/mc_tiny.toml (chunks of 2), trajectories of

@@ -4,8 +4,8 @@ Layout of ``hmc-jax campaign STUDY.toml --draws N --out DIR``::
 
     DIR/manifest.json          identity (study hash, seed, sampler, draws, chunk size,
                                LMI policy) + versions + timings; written FIRST
-    DIR/study.toml             the study file as given (its parsed content hashes to
-                               identity.study_sha256)
+    DIR/study.toml             the study file's text (UTF-8, without a byte-order mark;
+                               its parsed content hashes to identity.study_sha256)
     DIR/.lock                  the lock (flock) and its holder: PID, host, command
     DIR/chunks/draws-A-B.parquet   one file per finished chunk (draws A..B)
     DIR/draws.parquet          all rows, written once every chunk is done
