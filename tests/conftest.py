@@ -74,10 +74,11 @@ def subprocess_env(cache: Path | None = None, **extra: str) -> dict:
 #: with ``--dist loadgroup`` a worker takes a whole group, so the long ones must not
 #: start last. The paper cases' groups are set in tests/test_paper_cases.py, the
 #: process-timing tests' ("processes") in their modules.
-FIRST = ("paper-case4", "processes", "paper-case3", "paper-small")
+FIRST = ("processes", "paper-case4", "paper-small", "paper-case3", "test_robust.py",
+         "test_engine.py", "test_lmi_track.py", "test_generated_bad_input.py")
 #: modules whose tests share no costly fixture: their tests are spread over the workers
 #: one by one instead of running as one group
-SPREAD = ("test_studies.py", "test_generated_bad_input.py")
+SPREAD = ("test_studies.py",)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -100,10 +101,24 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session")
 def tiny_campaign(tmp_path_factory):
     """The 6-draw campaign of tests/data/mc_tiny.toml (chunks of 2), trajectories of
-    draws 0, 1 and 4 stored; shared by the campaign, replay and report tests."""
+    draws 0, 1 and 4 stored; shared by the campaign, replay and report tests.
+
+    Built once per session: under xdist the first worker to ask builds it in the
+    session's shared temporary folder while the others wait on a lock (so its two
+    programs are compiled once, not once per worker), and each worker gets a copy of
+    its own to use (tests rerun and edit it)."""
+    import fcntl
+
     import pandas as pd
 
     from hmc_jax.campaign.run import run_campaign
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if "PYTEST_XDIST_WORKER" in os.environ else base
+    master = shared / "tiny-campaign" / "tiny"
+    with open(shared / "tiny-campaign.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (master / "draws.parquet").exists():  # resumes a build a worker left
+            run_campaign(TINY, master, progress=False, trajectories=[0, 1, 4])
     out = tmp_path_factory.mktemp("camp") / "tiny"
-    path = run_campaign(TINY, out, progress=False, trajectories=[0, 1, 4])
-    return out, pd.read_parquet(path)
+    shutil.copytree(master, out, ignore=shutil.ignore_patterns(".lock"))
+    return out, pd.read_parquet(out / "draws.parquet")

@@ -122,22 +122,22 @@ def test_a_worker_killed_mid_task_costs_only_its_task(tiny_campaign, tmp_path):
 def test_a_task_that_kills_every_worker_is_lost_and_the_campaign_resumes(tiny_campaign,
                                                                         tmp_path, env, cache):
     """The path "task lost after the retries → exit 1, resumable": a worker preload makes
-    every worker that starts the chunk of draws 2-3 SIGKILL itself. The scheduler gives
-    the task up after ``allowed-failures`` dead workers (the executor sets 2: three
-    deaths); the command exits 1 naming the lost draws, stores the other chunks, writes
-    no draws table and says the same command runs them; rerun in this process, the
-    campaign ends with the reference rows."""
+    every chunk task SIGKILL its worker as it starts (before any compile, so the test
+    costs a few worker restarts). The scheduler gives each task up after
+    ``allowed-failures`` dead workers (the executor sets 2); the command exits 1 naming
+    the lost draws, writes no chunk and no draws table, marks the manifest incomplete
+    and says the same command runs them; rerun in this process, the campaign ends with
+    the reference rows."""
     _, full = tiny_campaign
-    pre = tmp_path / "die_on_draw_2.py"
+    pre = tmp_path / "die_in_every_task.py"
     pre.write_text(
         "import os, signal\n"
         "from hmc_jax.campaign import plan\n"
-        "_real = plan.run_chunk_task\n"
-        "def run_chunk_task(*args, **kw):\n"
-        "    if 2 in kw['ids']:\n"
+        "if not hasattr(plan.run_chunk_task, 'dies'):  # a preload may be imported twice\n"
+        "    def run_chunk_task(*args, **kw):\n"
         "        os.kill(os.getpid(), signal.SIGKILL)\n"
-        "    return _real(*args, **kw)\n"
-        "plan.run_chunk_task = run_chunk_task\n")
+        "    run_chunk_task.dies = True\n"
+        "    plan.run_chunk_task = run_chunk_task\n")
     out = tmp_path / "c"
     cmd = [sys.executable, "-m", "hmc_jax.cli", "campaign", str(TINY), "--out", str(out),
            "--quiet", "--compile-cache", str(cache)]
@@ -147,14 +147,14 @@ def test_a_task_that_kills_every_worker_is_lost_and_the_campaign_resumes(tiny_ca
     assert "Traceback" not in res.stderr
     errors = [ln for ln in res.stderr.splitlines() if ln.startswith("hmc-jax: error: ")]
     assert len(errors) == 1, res.stderr
-    assert "draws 2..3" in errors[0] and "the same command runs them" in errors[0]
-    assert sorted(p.name for p in (out / "chunks").glob("draws-*.parquet")) == [
-        "draws-000000-000001.parquet", "draws-000004-000005.parquet"]
+    assert "3 chunk(s) could not be run by the cluster (draws " in errors[0]
+    assert "KilledWorker" in errors[0] and "the same command runs them" in errors[0]
+    assert list((out / "chunks").glob("draws-*.parquet")) == []
     assert not (out / "draws.parquet").exists()
     assert json.loads((out / "manifest.json").read_text())["status"] == "incomplete"
     assert main(cmd[3:]) == 0  # the same command, in this process and without the preload
     _same_rows(out, full)
-    assert [r["first"] for r in _chunks_record(out)] == [2]  # only the lost chunk reran
+    assert [r["first"] for r in _chunks_record(out)] == [0, 2, 4]
 
 
 def _wait_for_chunk(out: Path, proc, timeout=600):

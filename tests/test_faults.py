@@ -30,9 +30,10 @@ pytestmark = [pytest.mark.timeout(1800), pytest.mark.xdist_group("processes")]
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
+def env(tiny_campaign, tmp_path_factory):
     # the processes are SIGKILLed at any moment, also while writing the cache: their own
-    # copy of the session's cache, never the shared one
+    # copy of the session's cache, never the shared one; taken once the session's tiny
+    # campaign is built, so it holds this module's program
     return subprocess_env(private_cache(tmp_path_factory.mktemp("xla")))
 
 
