@@ -93,7 +93,7 @@ def pytest_collection_modifyitems(config, items):
 
     def rank(item):
         mark = item.get_closest_marker("xdist_group")
-        name = mark.args[0] if mark and mark.args else mark.kwargs.get("name") if mark else ""
+        name = (mark.args or [mark.kwargs.get("name")])[0] if mark else None
         return FIRST.index(name) if name in FIRST else len(FIRST)
     items.sort(key=rank)  # stable: each group keeps its own order
 

@@ -31,15 +31,22 @@ def _rows_of(table: pd.DataFrame, ids: Sequence[int]) -> pd.DataFrame:
     return table.set_index("draw").loc[list(ids)].reset_index()
 
 
+def _run_padded(study: Study, table: pd.DataFrame, ids: Sequence[int], size: int, seed: int,
+                setup: EngineSetup):
+    """``(padded ids, batch, host outcome)`` of draws ``ids`` run as one batch of ``size``.
+
+    The last chunk is padded to the chunk size with copies of its first draw, so every
+    chunk has the same shape and nothing recompiles; callers drop the padded elements."""
+    padded = list(ids) + [ids[0]] * (size - len(ids))
+    batch = draws.engine_draws(study, _rows_of(table, padded), seed)
+    return padded, batch, _host(engine.run_jit(setup.config, setup.controls, batch))
+
+
 def run_chunk(study: Study, table: pd.DataFrame, ids: Sequence[int], size: int, seed: int,
               setup: EngineSetup) -> pd.DataFrame:
     """The table rows of draws ``ids`` (at most ``size``), run as one batch of ``size``."""
-    # Pad the last chunk to the chunk size with copies of its first draw, so every
-    # chunk has the same shape and nothing recompiles; padded rows are dropped.
-    padded = list(ids) + [ids[0]] * (size - len(ids))
     try:
-        batch = draws.engine_draws(study, _rows_of(table, padded), seed)
-        out = _host(engine.run_jit(setup.config, setup.controls, batch))
+        padded, _, out = _run_padded(study, table, ids, size, seed, setup)
         rows = records.outcome_rows(out, study, np.asarray(padded))[: len(ids)]
     except Exception as exc:  # noqa: BLE001 - one failing chunk is data, not a crash
         rows = pd.DataFrame({"draw": list(ids), "status": records.ERROR, "passed": False,
@@ -56,17 +63,14 @@ def run_chunk(study: Study, table: pd.DataFrame, ids: Sequence[int], size: int, 
 
 
 def run_trajectories(study: Study, table: pd.DataFrame, ids: Sequence[int], size: int,
-                     seed: int, want: Sequence[int], setup: EngineSetup | None = None
+                     seed: int, want: Sequence[int], setup: EngineSetup
                      ) -> dict[int, pd.DataFrame]:
     """The per-step trajectories of draws ``want`` (a subset of ``ids``), each from its
     chunk's own batch: ``ids`` padded to ``size`` as :func:`run_chunk` pads them, run by
-    the recording program (``setup``, default ``engine_setup(study, record=True)``), so
-    every draw runs at the batch size and position its row came from and its trajectory
-    agrees with its row as a replay does (to 1e-9, :mod:`hmc_jax.analysis.replay`)."""
-    setup = engine_setup(study, record=True) if setup is None else setup
-    padded = list(ids) + [ids[0]] * (size - len(ids))
-    batch = draws.engine_draws(study, _rows_of(table, padded), seed)
-    out = _host(engine.run_jit(setup.config, setup.controls, batch))
+    the recording program (``setup = engine_setup(study, record=True)``), so every draw
+    runs at the batch size and position its row came from and its trajectory agrees with
+    its row as a replay does (to 1e-9, :mod:`hmc_jax.analysis.replay`)."""
+    _, batch, out = _run_padded(study, table, ids, size, seed, setup)
     pos = {d: j for j, d in enumerate(ids)}
     return {int(i): _trajectory(study, out, batch, pos[i]) for i in want}
 

@@ -71,15 +71,20 @@ def set_compile_cache(path: str | None) -> None:
     program cached, however fast it compiled); None leaves the setting as it is."""
     if path is None or _COMPILE_CACHE[0] == path:
         return
+    os.makedirs(path, exist_ok=True)
+    _set_cache_options((str(path), 0.0, 0))
+    _COMPILE_CACHE[0] = path
+
+
+def _set_cache_options(values) -> None:
+    """Set :data:`_CACHE_OPTIONS` to ``values`` and re-open JAX's cache with them."""
     import jax
     from jax.experimental.compilation_cache import compilation_cache as cc
-    os.makedirs(path, exist_ok=True)
-    for name, value in zip(_CACHE_OPTIONS, (str(path), 0.0, 0)):
+    for name, value in zip(_CACHE_OPTIONS, values):
         jax.config.update(name, value)
     # JAX opens its cache once per process, at the first compile: re-open it at the new
     # folder (the setting alone would not move a cache already in use)
     cc.reset_cache()
-    _COMPILE_CACHE[0] = path
 
 
 @contextlib.contextmanager
@@ -91,16 +96,13 @@ def compile_cache_scope(path: str | None):
         yield
         return
     import jax
-    from jax.experimental.compilation_cache import compilation_cache as cc
-    before = [getattr(jax.config, name) for name in _CACHE_OPTIONS], _COMPILE_CACHE[0]
+    options, active = [getattr(jax.config, name) for name in _CACHE_OPTIONS], _COMPILE_CACHE[0]
     set_compile_cache(path)
     try:
         yield
     finally:
-        for name, value in zip(_CACHE_OPTIONS, before[0]):
-            jax.config.update(name, value)
-        cc.reset_cache()
-        _COMPILE_CACHE[0] = before[1]
+        _set_cache_options(options)
+        _COMPILE_CACHE[0] = active
 
 
 @dataclass
