@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -144,7 +145,7 @@ def test_a_task_that_kills_every_worker_is_lost_and_the_campaign_resumes(tiny_ca
     res = subprocess.run(cmd + ["--workers", "1"], capture_output=True, text=True, timeout=600,
                          env=dict(env, DASK_DISTRIBUTED__WORKER__PRELOAD=json.dumps([str(pre)])))
     assert res.returncode == 1, res.stderr
-    assert "Traceback" not in res.stderr
+    assert _foreign_tracebacks_only(res.stderr), res.stderr
     errors = [ln for ln in res.stderr.splitlines() if ln.startswith("hmc-jax: error: ")]
     assert len(errors) == 1, res.stderr
     assert "3 chunk(s) could not be run by the cluster (draws " in errors[0]
@@ -155,6 +156,34 @@ def test_a_task_that_kills_every_worker_is_lost_and_the_campaign_resumes(tiny_ca
     assert main(cmd[3:]) == 0  # the same command, in this process and without the preload
     _same_rows(out, full)
     assert [r["first"] for r in _chunks_record(out)] == [0, 2, 4]
+
+
+def _foreign_tracebacks_only(stderr: str) -> bool:
+    """No traceback of the hmc-jax process: every traceback in ``stderr`` has only frames
+    of distributed, asyncio or multiprocessing. A worker process that its nanny was
+    restarting when the cluster closed can print one from ``Worker.close`` (a race inside
+    distributed 2026.11, seen once in CI with two test workers; the executor's ``_settle``
+    narrows it) — Dask's process, not ours; an error of ours would show an hmc_jax frame."""
+    frames = re.findall(r'^\s*File "([^"]+)"', stderr, flags=re.M)
+    if "Traceback" in stderr and not frames:
+        return False
+    ours = [f for f in frames if not re.search(r"/(distributed|asyncio|multiprocessing|"
+                                                 r"tornado|concurrent)/", f)]
+    return not ours
+
+
+def test_foreign_tracebacks_only_tells_dask_noise_from_ours():
+    dask_noise = ('Traceback (most recent call last):\n'
+                  '  File "/v/site-packages/distributed/worker.py", line 1473, in close\n'
+                  'RuntimeError: ConnectionPool is closed\n')
+    ours = ('Traceback (most recent call last):\n'
+            '  File "/w/hmc_jax/cli.py", line 10, in main\n'
+            '  File "/v/site-packages/distributed/client.py", line 5, in close\n'
+            'RuntimeError: boom\n')
+    assert _foreign_tracebacks_only("hmc-jax: error: x\n")
+    assert _foreign_tracebacks_only(dask_noise + "hmc-jax: error: x\n")
+    assert not _foreign_tracebacks_only(dask_noise + ours)
+    assert not _foreign_tracebacks_only("Traceback (most recent call last):\nKeyError\n")
 
 
 def _wait_for_chunk(out: Path, proc, timeout=600):

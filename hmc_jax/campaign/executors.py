@@ -31,6 +31,8 @@ from . import plan as plan_mod
 CONNECT_TIMEOUT_S = 20.0
 #: times a chunk task is retried after its worker died (then it is left for a resume)
 RETRIES = 2
+#: At most this long, before closing our LocalCluster, for its workers to be up (``_settle``).
+SETTLE_S = 30.0
 
 
 class ChunkLost(RuntimeError):
@@ -116,6 +118,8 @@ class DaskExecutor:
 
     def __exit__(self, *exc):
         try:
+            if self.cluster is not None and self.client is not None:
+                _settle(self.client, self._n)
             if self._own_client and self.client is not None:
                 self.client.close()
             if self.cluster is not None:
@@ -192,6 +196,17 @@ def _connect(Client, address: str):
         raise CampaignError(f"--scheduler {address!r}: cannot reach the Dask scheduler within "
                             f"{CONNECT_TIMEOUT_S:.0f} s ({type(exc).__name__}: {exc}); "
                             "nothing was written") from None
+
+
+def _settle(client, n: int) -> None:
+    """Before closing our LocalCluster, let a worker that its nanny is restarting (after
+    a task killed the last one) finish starting: closing a worker mid-start races inside
+    distributed (2026.11: the worker process prints "RuntimeError: ConnectionPool is
+    closed" from ``Worker.close``). Bounded; a cluster that cannot settle is closed anyway."""
+    try:
+        client.wait_for_workers(n, timeout=SETTLE_S)
+    except Exception:  # noqa: BLE001 - TimeoutError, or a comm already gone: close anyway
+        pass
 
 
 def _kill_children() -> None:
