@@ -30,6 +30,7 @@ from hmc_jax.lmi import (
     symmetrise,
 )
 from hmc_jax.lmi import _cvxpy as lmi_cvxpy
+from hmc_jax.lmi import _validate
 from hmc_jax.lmi._result import decide_status
 
 # Clarabel settings for single high-accuracy solves (see test_lqr_gain).
@@ -363,6 +364,58 @@ BAD_INPUTS = [
 def test_bad_inputs_raise(over, name):
     with pytest.raises(LMIInputError, match=rf"^{name}\b"):
         alpha_gain(**over)
+
+
+# Beyond BAD_INPUTS: values only the conversion itself or the weight check rejects.
+MORE_BAD_INPUTS = [
+    (dict(x=None), "x"),
+    (dict(A="abc"), "A"),
+    (dict(Wx=[[1.0, 2.0], [3.0]]), "Wx"),
+    (dict(umax=np.inf), "umax"),
+    (dict(ymax=[10.0, np.nan]), "ymax"),
+    (dict(Wx=0.0, Wu=0.0), "Wx, Wu"),
+    (dict(x=np.ones((2, 3))), "x"),  # batch axes: the cvxpy backend solves one problem
+]
+
+
+def _validate_kw(over):
+    kw = dict(A=A_ALPHA, B=B_ALPHA, x=X_ALPHA, Wx=np.eye(3), Wu=0.01, **ALPHA_KW)
+    kw.update(over)
+    return kw
+
+
+@pytest.mark.parametrize("over,name", [b for b in BAD_INPUTS + MORE_BAD_INPUTS
+                                       if not {"margin", "backend"} & set(b[0])])
+def test_numpy_validation_rejects_as_jax_does(over, name):
+    """The cvxpy path validates in numpy (``xp=np``): every input the jax.numpy
+    validator rejects it rejects too, naming the same argument, with the same message
+    (None aside: jnp and numpy word its refusal differently)."""
+    kw = _validate_kw(over)
+    with pytest.raises(LMIInputError, match=rf"^{name}\b") as e_np:
+        alpha_gain(**over)
+    try:
+        _validate.validate(**kw)  # the JAX backend's reading (batch axes allowed)
+    except LMIInputError as e_jnp:
+        if over.get("x", 0) is not None:
+            assert str(e_jnp) == str(e_np.value)
+    else:
+        assert np.ndim(over.get("x")) > 1  # a batch: valid for the JAX backend only
+
+
+def test_numpy_validation_same_problem():
+    """Valid inputs: the numpy validator's Problem equals the jax.numpy one, field by
+    field (exactly: both only reshape, broadcast and convert to float64)."""
+    for over in ({}, dict(Wx=2.0, umax=[30.0], C=C_ALPHA[0], ymax=10.0),
+                 dict(A=np.stack([A_ALPHA, 0.9 * A_ALPHA]), Bd=BD_ALPHA[:, 0])):
+        kw = _validate_kw(over)
+        p_np, b_np = _validate.validate(**kw, xp=np)
+        p_j, b_j = _validate.validate(**kw)
+        assert b_np == b_j == ()
+        for f, a, b in zip(_validate.Problem._fields, p_np, p_j):
+            assert (a is None) == (b is None), f
+            if a is not None:
+                assert isinstance(a, np.ndarray), f
+                np.testing.assert_array_equal(a, np.asarray(b), err_msg=f)
 
 
 def test_status_rule():

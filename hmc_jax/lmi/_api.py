@@ -154,7 +154,7 @@ def normalised_problem(
 
 def _one_problem(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax):
     """The validated problem of one instance, as numpy arrays (the cvxpy backend)."""
-    prob, batch = validate(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax)
+    prob, batch = validate(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax, xp=np)
     if batch:
         raise LMIInputError(f"x: got shape {tuple(prob.x.shape)}; the cvxpy backend solves "
                             "one problem, allowed (n,); leading batch axes need "

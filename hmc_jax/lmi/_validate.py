@@ -3,7 +3,10 @@
 :func:`validate` checks the arguments of :func:`hmc_jax.lmi.robust_gain` (shapes,
 finiteness, positivity, the arguments that come together) once, for the cvxpy
 reference backend (one problem) and the JAX backend (leading batch axes of ``x``), and
-returns a :class:`Problem` of float64 ``jnp`` arrays broadcast to ``(*batch, ...)``.
+returns a :class:`Problem` of float64 arrays broadcast to ``(*batch, ...)``: ``jnp``
+arrays by default (they may be tracers under ``jit``), numpy arrays with ``xp=np``, the
+cvxpy path's choice (the same checks and messages, without a JAX dispatch per
+argument: converting through ``jnp`` cost about 5 ms a solve there).
 Every failure raises :class:`hmc_jax.errors.LMIInputError` naming the argument, what
 was received and what is allowed.
 """
@@ -55,18 +58,21 @@ def _is_concrete(a) -> bool:
     return not isinstance(a, jax.core.Tracer)
 
 
-def _arr(name: str, value):
+def _arr(name: str, value, xp=jnp):
+    if value is None and xp is np:  # np.asarray(None, float) is NaN; jnp refuses it
+        raise LMIInputError(f"{name}: expected a real array, got None (None is not a "
+                            "valid value)")
     try:
-        a = jnp.asarray(value, dtype=jnp.float64)
+        a = xp.asarray(value, dtype=xp.float64)
     except (TypeError, ValueError) as exc:
         raise LMIInputError(f"{name}: expected a real array, got {value!r} ({exc})") from exc
-    if _is_concrete(a) and not bool(jnp.all(jnp.isfinite(a))):
+    if _is_concrete(a) and not bool(xp.all(xp.isfinite(a))):
         raise LMIInputError(f"{name}: all entries must be finite, got {np.asarray(a)!r}")
     return a
 
 
 def _positive(name: str, a) -> None:
-    if _is_concrete(a) and not bool(jnp.all(a > 0)):
+    if _is_concrete(a) and not bool((a > 0).all()):
         raise LMIInputError(f"{name}: every entry must be > 0, got {np.asarray(a)!r}")
 
 
@@ -95,18 +101,18 @@ def _matrix(name, a, nb: int, rows: Optional[int], cols: int, allowed: str):
     return a
 
 
-def _bound(name, a, nb: int, batch: tuple, size: int, what: str):
+def _bound(name, a, nb: int, batch: tuple, size: int, what: str, xp=jnp):
     """``umax``/``ymax`` as ``(*b, size)``: a scalar or ``(size,)`` (shared; this
     reading wins when ``batch == (size,)``), ``(*batch, size)`` or ``(*batch, 1)``, or
     ``batch``-shaped (one bound for every entry of an instance)."""
     if a.ndim == 0:
-        a = a * jnp.ones(size)
+        a = a * xp.ones(size)
     if a.shape == (size,):
         return a[(None,) * nb] if nb else a
     if nb and a.ndim == nb + 1 and a.shape[-1] in (size, 1):
-        return a * jnp.ones(size)
+        return a * xp.ones(size)
     if nb and a.ndim == nb:
-        return a[..., None] * jnp.ones(size)
+        return a[..., None] * xp.ones(size)
     raise _shape_error(name, a, f"a scalar, ({size},) ({what}), (*batch,), (*batch, {size}) "
                        f"or (*batch, 1) with batch = {batch}")
 
@@ -119,7 +125,8 @@ def _scalar(name, a, nb: int, batch: tuple):
     return a
 
 
-def validate(A, B, x, Wx, Wu, Bd=None, gamma=None, dmax=None, umax=None, C=None, ymax=None):
+def validate(A, B, x, Wx, Wu, Bd=None, gamma=None, dmax=None, umax=None, C=None, ymax=None,
+             *, xp=jnp):
     """The checked :class:`Problem`, every field broadcast to ``(*batch, ...)``:
     ``(problem, batch)``, ``batch`` the leading axes of ``x`` (``()`` for one problem).
 
@@ -127,12 +134,13 @@ def validate(A, B, x, Wx, Wu, Bd=None, gamma=None, dmax=None, umax=None, C=None,
     every vertex of the other; scalar weights mean ``W·I``; scalar bounds are shared by
     every input (output row). Values are checked where they are concrete (not under
     ``jit``): finite, ``gamma, dmax, umax, ymax > 0``, not both weights zero.
+    ``xp``: the array module of the result, ``jax.numpy`` or ``numpy``.
     """
-    x = _arr("x", x)
+    x = _arr("x", x, xp)
     if x.ndim < 1 or x.shape[-1] < 1:
         raise _shape_error("x", x, "(n,) or (*batch, n)")
     batch, nb, n = tuple(x.shape[:-1]), x.ndim - 1, x.shape[-1]
-    A = _arr("A", A)
+    A = _arr("A", A, xp)
     if nb == 0 and A.ndim in (2, 3) and A.shape[-1] == A.shape[-2] and A.shape[-1] != n:
         # one problem: a well-formed A fixes the state dimension, the mismatch is x's
         # (with batch axes x fixes both the batch and n, and A is checked against it)
@@ -140,7 +148,7 @@ def validate(A, B, x, Wx, Wu, Bd=None, gamma=None, dmax=None, umax=None, C=None,
                            f"state dimension of A")
     A = _vertices("A", A, nb, (n, n), f"({n}, {n}), (*batch, {n}, {n}) or "
                   f"(*batch, L, {n}, {n}) with batch = {batch}")
-    B = _arr("B", B)
+    B = _arr("B", B, xp)
     if nb == 0 and B.ndim == 1 and B.shape[0] == n:
         B = B[:, None]
     if B.ndim < 2 or B.shape[-2] != n or B.shape[-1] < 1:
@@ -153,15 +161,15 @@ def validate(A, B, x, Wx, Wu, Bd=None, gamma=None, dmax=None, umax=None, C=None,
         raise LMIInputError(f"B: got {LB} vertices but A has {LA}; allowed the same "
                             "number, or one of them single (it is then shared)")
     L = max(LA, LB)
-    Wx, Wu = _arr("Wx", Wx), _arr("Wu", Wu)
+    Wx, Wu = _arr("Wx", Wx, xp), _arr("Wu", Wu, xp)
     if Wx.ndim == 0:
-        Wx = Wx * jnp.eye(n)
+        Wx = Wx * xp.eye(n)
     if Wu.ndim == 0:
-        Wu = Wu * jnp.eye(m)
+        Wu = Wu * xp.eye(m)
     Wx = _matrix("Wx", Wx, nb, None, n, f"a scalar, (p, {n}) or (*batch, p, {n})")
     Wu = _matrix("Wu", Wu, nb, None, m, f"a scalar, (q, {m}) or (*batch, q, {m})")
     if _is_concrete(Wx) and _is_concrete(Wu) and not bool(
-            jnp.all(jnp.any(Wx != 0, axis=(-2, -1)) | jnp.any(Wu != 0, axis=(-2, -1)))):
+            xp.all(xp.any(Wx != 0, axis=(-2, -1)) | xp.any(Wu != 0, axis=(-2, -1)))):
         raise LMIInputError("Wx, Wu: both are zero; at least one weight must be nonzero")
 
     given = {"Bd": Bd is not None, "gamma": gamma is not None, "dmax": dmax is not None}
@@ -170,35 +178,35 @@ def validate(A, B, x, Wx, Wu, Bd=None, gamma=None, dmax=None, umax=None, C=None,
         raise LMIInputError(f"{', '.join(missing)}: missing; Bd, gamma and dmax must be "
                             "given together")
     if Bd is not None:
-        Bd = _arr("Bd", Bd)
+        Bd = _arr("Bd", Bd, xp)
         if Bd.ndim == 1 and Bd.shape[0] == n:
             Bd = Bd[:, None]
         Bd = _matrix("Bd", Bd, nb, n, Bd.shape[-1] if Bd.ndim else 0,
                      f"({n},), ({n}, nd) or (*batch, {n}, nd)")
-        gamma = _scalar("gamma", _arr("gamma", gamma), nb, batch)
-        dmax = _scalar("dmax", _arr("dmax", dmax), nb, batch)
+        gamma = _scalar("gamma", _arr("gamma", gamma, xp), nb, batch)
+        dmax = _scalar("dmax", _arr("dmax", dmax, xp), nb, batch)
         _positive("gamma", gamma)
         _positive("dmax", dmax)
     if umax is not None:
-        umax = _bound("umax", _arr("umax", umax), nb, batch, m, "one bound per input")
+        umax = _bound("umax", _arr("umax", umax, xp), nb, batch, m, "one bound per input", xp)
         _positive("umax", umax)
     if (C is None) != (ymax is None):
         raise LMIInputError(f"{'ymax' if ymax is None else 'C'}: missing; C and ymax must "
                             "be given together")
     if C is not None:
-        C = _arr("C", C)
+        C = _arr("C", C, xp)
         if C.ndim == 1:
             C = C[None]
         C = _matrix("C", C, nb, None, n, f"({n},), (r, {n}) or (*batch, r, {n})")
-        ymax = _bound("ymax", _arr("ymax", ymax), nb, batch, C.shape[-2],
-                      "one bound per row of C")
+        ymax = _bound("ymax", _arr("ymax", ymax, xp), nb, batch, C.shape[-2],
+                      "one bound per row of C", xp)
         _positive("ymax", ymax)
 
     def full(a, core_nd):
-        return None if a is None else jnp.broadcast_to(a, batch + a.shape[a.ndim - core_nd:])
+        return None if a is None else xp.broadcast_to(a, batch + a.shape[a.ndim - core_nd:])
 
-    A = jnp.broadcast_to(A, A.shape[:nb] + (L, n, n))
-    B = jnp.broadcast_to(B, B.shape[:nb] + (L, n, m))
+    A = xp.broadcast_to(A, A.shape[:nb] + (L, n, n))
+    B = xp.broadcast_to(B, B.shape[:nb] + (L, n, m))
     try:
         prob = Problem(
             A=full(A, 3), B=full(B, 3), x=x, Wx=full(Wx, 2), Wu=full(Wu, 2),
