@@ -12,7 +12,13 @@ At each sampling time k, for each channel (α/δe, β/−δr, φ/δa):
 4. apply u = δ1 + uc with δ1 = K x(k); repeat.
 
 This object is imperative (it calls cvxpy) and is the baseline the batched engine is
-measured against. The numerics it calls are the pure functions the engine reuses.
+measured against. The identifier is the engine's own pure function, jitted and called
+once a step with numpy buffers in and numpy out; the rest of a step is a few scalar
+formulas, written here in numpy as twins of the jax.numpy ones the engine uses
+(:func:`tracking.augmented_system`, :func:`compensation.feedforward`, …: the same
+operations in the same order, so the same float64 numbers). Dispatching those small
+jax.numpy calls from Python cost about 5 ms a channel-step, more than the glue of
+the LMI solve itself; tests/test_reference.py checks each twin against its original.
 """
 from __future__ import annotations
 
@@ -23,7 +29,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from ..models import compensation, gray_id, tracking
+from ..models import gray_id, tracking
 from .. import lmi
 
 
@@ -67,8 +73,49 @@ class StepInfo(NamedTuple):
     u: float              # δ1 + uc (before actuator saturation), rad
 
 
-_identify = jax.jit(gray_id.identify, static_argnames=("config",))
-_push = jax.jit(gray_id.window_push)
+def _identify_tuple(y, u, c1, c2, prior, config):
+    """``gray_id.identify``'s (θ̂, status, cond), one jitted call and one transfer back."""
+    est = gray_id.identify(y, u, c1, c2, prior, config)
+    return est.theta, est.status, est.cond
+
+
+_identify = jax.jit(_identify_tuple, static_argnames=("config",))
+
+
+def feedforward(theta, c1: float, c2: float, y_cmd: float, trim: bool) -> float:
+    """uc = −ĝ⁻¹(m̂1 c1 + m̂2 c2 + Δ̂ + trim·(f̂1 + f̂2 − 1) y_c): the numpy twin of
+    :func:`compensation.feedforward` (same operations, same order)."""
+    f1, f2, g, m1, m2, d = (float(v) for v in theta)
+    lumped = m1 * c1 + m2 * c2 + d + ((f1 + f2 - 1.0) * y_cmd if trim else 0.0)
+    return -lumped / g
+
+
+def augmented_system(f1: float, f2: float, g: float, dt: float):
+    """(A, B) of :func:`tracking.augmented_system` in numpy: A = [[1, 0, T], [0, 0, 1],
+    [0, f2, f1]], B = [0, 0, g]ᵀ."""
+    A = np.array([[1.0, 0.0, dt], [0.0, 0.0, 1.0], [0.0, f2, f1]])
+    B = np.array([[0.0], [0.0], [g]])
+    return A, B
+
+
+class _Buffers:
+    """The identifier's window as numpy buffers: y (N+1,), u, c1, c2 (N,), oldest first.
+
+    The reference identifies by QR from the buffers alone (``gray_id.identify``), so the
+    running sums a ``gray_id.Window`` keeps for the engine's sliding solver are not
+    needed here; the buffers are those of ``gray_id.window_init``/``window_push``.
+    """
+
+    def __init__(self, N: int, y0: float):
+        self.y = np.full(N + 1, float(y0))
+        self.u, self.c1, self.c2 = np.zeros(N), np.zeros(N), np.zeros(N)
+
+    def push(self, y_new: float, u: float, c1: float, c2: float) -> None:
+        # new arrays, not shifts in place: the last ones may still be held by JAX
+        self.y = np.append(self.y[1:], y_new)
+        self.u = np.append(self.u[1:], u)
+        self.c1 = np.append(self.c1[1:], c1)
+        self.c2 = np.append(self.c2[1:], c2)
 
 
 class ChannelController:
@@ -77,7 +124,7 @@ class ChannelController:
     def __init__(self, s: ChannelSettings, y0: float, y0_id: float | None = None):
         """y0: the initial angle the feedback sees; y0_id: the identifier's (default y0)."""
         self.s = s
-        self.window = gray_id.window_init(s.id_config.window, y0 if y0_id is None else y0_id)
+        self.window = _Buffers(s.id_config.window, y0 if y0_id is None else y0_id)
         self.k = 0
         self.e = 0.0
         self.y_prev = y0
@@ -86,23 +133,27 @@ class ChannelController:
         self.theta = np.asarray(s.prior.mean, dtype=float)
         self._Bd = np.asarray(tracking.BD)
         self._C = np.asarray(tracking.constraint_rows(s.dt))
+        self._ymax = None if s.angle_max is None else np.asarray(
+            tracking.constraint_bounds(s.angle_max, s.rate_max, s.y_cmd))
 
     def step(self, y: float, c1: float, c2: float) -> StepInfo:
         """Control for measurement y(k) and cross-channel angles c1(k), c2(k)."""
         s = self.s
         id_status, id_cond = -1, float("nan")
         if s.identify and self.k >= s.id_config.window:
-            est = _identify(*gray_id.window_data(self.window), s.prior, config=s.id_config)
-            self.theta = np.asarray(est.theta)
-            id_status, id_cond = int(est.status), float(est.cond)
-        f1, f2, g = self.theta[:3]
+            w = self.window
+            theta, status, cond = jax.device_get(
+                _identify(w.y, w.u, w.c1, w.c2, s.prior, config=s.id_config))
+            self.theta = np.asarray(theta)
+            id_status, id_cond = int(status), float(cond)
+        f1, f2, g = (float(v) for v in self.theta[:3])
 
-        uc = float(compensation.feedforward(self.theta, c1, c2, s.y_cmd, s.trim)) \
-            if s.compensate else 0.0
-        umax = float(compensation.tightened_bound(s.delta_max, uc))
-        x = np.asarray(tracking.tracking_state(self.e, self.y_prev, y, s.y_cmd))
+        uc = feedforward(self.theta, c1, c2, s.y_cmd, s.trim) if s.compensate else 0.0
+        umax = s.delta_max - abs(uc)  # compensation.tightened_bound
+        # tracking.tracking_state: x = [e, y(k−1) − y_c, y(k) − y_c]
+        x = np.array([self.e, self.y_prev - s.y_cmd, y - s.y_cmd])
 
-        A, B, _ = (np.asarray(m) for m in tracking.augmented_system(f1, f2, g, s.dt))
+        A, B = augmented_system(f1, f2, g, s.dt)
         t0 = time.perf_counter()
         if s.input_bound and umax <= 0.0:
             status, a, min_eig = lmi.INPUT_INFEASIBLE, float("nan"), float("nan")
@@ -113,8 +164,7 @@ class ChannelController:
             if s.input_bound:
                 kw.update(umax=umax)
             if s.angle_max is not None:
-                kw.update(C=self._C, ymax=np.asarray(
-                    tracking.constraint_bounds(s.angle_max, s.rate_max, s.y_cmd)))
+                kw.update(C=self._C, ymax=self._ymax)
             res = lmi.robust_gain(A, B, x, s.Wx, s.Wu, **kw)
             status, a, min_eig = res.status, float(res.a), float(res.min_eig)
             if lmi.is_certified(res):
@@ -125,7 +175,7 @@ class ChannelController:
 
         delta1 = float(self.K @ x)
         u = delta1 + uc
-        self.e = float(tracking.integrate_error(self.e, y, s.y_cmd, s.dt))
+        self.e = self.e + s.dt * (y - s.y_cmd)  # tracking.integrate_error
         self.y_prev = y
         self.k += 1
         return StepInfo(self.theta.copy(), id_status, id_cond, uc, umax, status, a, min_eig,
@@ -133,4 +183,4 @@ class ChannelController:
 
     def observe(self, y_next: float, u_applied: float, c1: float, c2: float) -> None:
         """Push the applied input u(k) (after saturation), c(k) and y(k+1) into the window."""
-        self.window = _push(self.window, y_next, u_applied, c1, c2)
+        self.window.push(y_next, u_applied, c1, c2)

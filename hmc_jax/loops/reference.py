@@ -11,6 +11,10 @@ Plants:
   α(k+1) = f1 α(k) + f2 α(k−1) + g δe(k) + Δα(k), with Δα(k) = T²·M2(t_k): the
   per-step effect of the same pitching-moment disturbance (docs/paper-reading.md).
 
+Per step the Python loop calls JAX only for the plant (one jitted step, numpy in and
+out), the ground truth and the noise (one jitted call each) and each channel's
+identifier (:mod:`hmc_jax.loops.controller`); everything else is numpy.
+
 Noise: white Gaussian noise on the measured angles; ``noise.target`` says who sees
 it (identifier and controller, or only the identifier's data). Tracking metrics use
 the true angles.
@@ -42,6 +46,11 @@ class Run:
     settings: dict     # channel -> ChannelSettings
 
 
+# jitted: one call a step (eager jax.numpy dispatches each operation), and XLA's sin as
+# in the engine, not libm's
+_moments = jax.jit(plant.disturbance_moments)
+
+
 class _CharPlant:
     """α(k+1) = f1 α(k) + f2 α(k−1) + g u(k) + T² M2(t_k)."""
 
@@ -60,7 +69,7 @@ class _CharPlant:
 
     def step(self, delta, t):
         de = float(delta[1])  # already saturated by the caller
-        dist = self.dt ** 2 * float(plant.disturbance_moments(t, self.params)[1])
+        dist = self.dt ** 2 * float(np.asarray(_moments(t, self.params))[1])
         y_next = float(charmodel.charmodel_step(self.y, self.y_prev, de, dist, self.model))
         self.y_prev, self.y = self.y, y_next
 
@@ -87,7 +96,7 @@ class _NonlinearPlant:
                                        substeps=self.sub, delta_max=np.inf))
 
     def truth(self):
-        tr = self._truth(self.params, self.x[0], dt=self.dt)
+        tr = jax.device_get(self._truth(self.params, self.x[0], dt=self.dt))  # one transfer
         return {ch: tuple(float(v) for v in getattr(tr, ch)) for ch in CHANNELS}
 
 
