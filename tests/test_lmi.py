@@ -31,7 +31,7 @@ from hmc_jax.lmi import (
 )
 from hmc_jax.lmi import _cvxpy as lmi_cvxpy
 from hmc_jax.lmi import _validate
-from hmc_jax.lmi._result import decide_status
+from hmc_jax.lmi._result import bmat2d, decide_status
 
 # Clarabel settings for single high-accuracy solves (see test_lqr_gain).
 TIGHT = ACCURATE_SOLVER_OPTS
@@ -391,6 +391,7 @@ def test_numpy_validation_rejects_as_jax_does(over, name):
     validator rejects it rejects too, naming the same argument, with the same message
     (None aside: jnp and numpy word its refusal differently)."""
     kw = _validate_kw(over)
+    alpha_gain()  # the valid structure is cached: a bad value of that shape is seen there
     with pytest.raises(LMIInputError, match=rf"^{name}\b") as e_np:
         alpha_gain(**over)
     try:
@@ -404,18 +405,28 @@ def test_numpy_validation_rejects_as_jax_does(over, name):
 
 def test_numpy_validation_same_problem():
     """Valid inputs: the numpy validator's Problem equals the jax.numpy one, field by
-    field (exactly: both only reshape, broadcast and convert to float64)."""
-    for over in ({}, dict(Wx=2.0, umax=[30.0], C=C_ALPHA[0], ymax=10.0),
-                 dict(A=np.stack([A_ALPHA, 0.9 * A_ALPHA]), Bd=BD_ALPHA[:, 0])):
+    field, and so does the structure-cached one on its first call and on later calls
+    (exactly: all of them only reshape, broadcast, scale by I and convert to float64)."""
+    for over in ({}, dict(Wx=2.0, Wu=0.5, umax=[30.0], C=C_ALPHA[0], ymax=10.0),
+                 dict(A=np.stack([A_ALPHA, 0.9 * A_ALPHA]), B=B_ALPHA[:, 0],
+                      Bd=BD_ALPHA[:, 0], umax=None),
+                 dict(A=A_ALPHA[None], B=np.stack([B_ALPHA, 2 * B_ALPHA]), Bd=None,
+                      gamma=None, dmax=None, C=None, ymax=None)):
         kw = _validate_kw(over)
-        p_np, b_np = _validate.validate(**kw, xp=np)
         p_j, b_j = _validate.validate(**kw)
-        assert b_np == b_j == ()
-        for f, a, b in zip(_validate.Problem._fields, p_np, p_j):
-            assert (a is None) == (b is None), f
-            if a is not None:
-                assert isinstance(a, np.ndarray), f
-                np.testing.assert_array_equal(a, np.asarray(b), err_msg=f)
+        results = [_validate.validate(**kw, xp=np), _validate.validate_numpy(**kw),
+                   _validate.validate_numpy(**kw)]
+        kw2 = {**kw, "x": 2 * kw["x"]}  # new values, same structure: the cached path
+        p_j2 = _validate.validate(**kw2)[0]
+        for (p_np, b_np), want in zip(results + [_validate.validate_numpy(**kw2)],
+                                      [p_j] * 3 + [p_j2]):
+            assert b_np == b_j == ()
+            for f, a, b in zip(_validate.Problem._fields, p_np, want):
+                assert (a is None) == (b is None), f
+                if a is not None:
+                    assert isinstance(a, np.ndarray), f
+                    np.testing.assert_array_equal(a, np.asarray(b), err_msg=f)
+    assert _validate._SHAPES  # the structures were recorded
 
 
 def test_status_rule():
@@ -493,6 +504,11 @@ def test_blocks_same_in_cvxpy_numpy_and_jax():
     for k in ref:
         np.testing.assert_allclose(exprs[k].value, ref[k], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(np.asarray(jblocks[k]), ref[k], rtol=1e-12, atol=1e-12)
+    # the certificate's lean block constructor: np.block's matrices, exactly
+    lean = lmi_blocks(data, Qv, Yv, av, Xv, bmat=bmat2d)
+    assert list(lean) == list(ref)
+    for k in ref:
+        np.testing.assert_array_equal(lean[k], ref[k])
 
 
 def test_result_fields():

@@ -10,7 +10,7 @@ from . import _cvxpy
 from ._blocks import LMIData
 from ._result import LMIResult, certificate, decide_status
 from ._scaling import X_FLOOR, normalise, unscale
-from ._validate import as_numpy, check_margin, validate
+from ._validate import as_numpy, check_margin, validate_numpy
 
 BACKENDS = ("cvxpy", "jax")
 
@@ -154,7 +154,7 @@ def normalised_problem(
 
 def _one_problem(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax):
     """The validated problem of one instance, as numpy arrays (the cvxpy backend)."""
-    prob, batch = validate(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax, xp=np)
+    prob, batch = validate_numpy(A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax)
     if batch:
         raise LMIInputError(f"x: got shape {tuple(prob.x.shape)}; the cvxpy backend solves "
                             "one problem, allowed (n,); leading batch axes need "

@@ -86,6 +86,13 @@ def is_certified(result: LMIResult) -> bool:
     return result.status == CERTIFIED
 
 
+def bmat2d(rows) -> np.ndarray:
+    """``np.block`` for a list of rows of 2-D arrays: the same matrix, without
+    ``np.block``'s generality (scalars, any depth), which costs about 60 µs for an
+    11×11 dissipation block against 10 µs here."""
+    return np.concatenate([np.concatenate(r, axis=1) for r in rows], axis=0)
+
+
 def certificate(data: LMIData, Q, Y, a, X) -> dict[str, float]:
     """Smallest eigenvalue of every LMI matrix and of ``Q`` at a point, by name.
 
@@ -95,7 +102,7 @@ def certificate(data: LMIData, Q, Y, a, X) -> dict[str, float]:
     (Sylvester's law), so positive definiteness here is positive definiteness of the
     paper's matrices. ``X`` is the scaled ``X = S X₀ S`` of ``_blocks.py``.
     """
-    blocks = lmi_blocks(data, Q, Y, a, X, bmat=np.block)
+    blocks = lmi_blocks(data, Q, Y, a, X, bmat=bmat2d)
     eigs = {k: float(np.linalg.eigvalsh(symmetrise(M))[0]) for k, M in blocks.items()}
     eigs["Q"] = float(np.linalg.eigvalsh(symmetrise(Q))[0])
     return eigs

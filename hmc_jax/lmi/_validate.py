@@ -7,6 +7,9 @@ returns a :class:`Problem` of float64 arrays broadcast to ``(*batch, ...)``: ``j
 arrays by default (they may be tracers under ``jit``), numpy arrays with ``xp=np``, the
 cvxpy path's choice (the same checks and messages, without a JAX dispatch per
 argument: converting through ``jnp`` cost about 5 ms a solve there).
+:func:`validate_numpy` is that numpy reading with the shape logic done once per
+structure (which arguments are given, and their shapes), as a closed loop calls it
+with the same structure at every step.
 Every failure raises :class:`hmc_jax.errors.LMIInputError` naming the argument, what
 was received and what is allowed.
 """
@@ -218,3 +221,57 @@ def validate(A, B, x, Wx, Wu, Bd=None, gamma=None, dmax=None, umax=None, C=None,
     return prob, batch
 
 
+
+
+#: The shape logic of :func:`validate` for one numpy problem, once per structure: the
+#: arguments' shapes (None for an absent one) -> the shape of each Problem field.
+_SHAPES: dict[tuple, tuple] = {}
+_POSITIVE = ("gamma", "dmax", "umax", "ymax")
+
+
+def validate_numpy(A, B, x, Wx, Wu, Bd=None, gamma=None, dmax=None, umax=None, C=None,
+                   ymax=None):
+    """:func:`validate` with ``xp=np`` (the cvxpy backend), its shape logic run once per
+    structure.
+
+    Which arguments are given and their shapes decide every shape check and every
+    reshape of :func:`validate`, so a structure seen before needs only the checks of
+    values (finite; ``gamma, dmax, umax, ymax > 0``; not both weights zero) and the
+    recorded reshapes: a single vertex or shared matrix broadcast, a vector ``B``/``Bd``
+    as a column, a scalar weight ``W`` as ``W·I``. Anything else (a new structure, a
+    value that fails, an argument numpy cannot convert) goes through :func:`validate`
+    itself, which raises its own message. Same result, same errors.
+    """
+    args = (A, B, x, Wx, Wu, Bd, gamma, dmax, umax, C, ymax)
+    try:
+        arrs = [None if v is None else np.asarray(v, dtype=np.float64) for v in args]
+    except (TypeError, ValueError):
+        arrs = None
+    key = None if arrs is None else tuple(None if a is None else a.shape for a in arrs)
+    shapes = _SHAPES.get(key)
+    if shapes is not None and _values_ok(arrs):
+        return Problem(*(None if a is None else _reshaped(f, a, t)
+                         for f, a, t in zip(Problem._fields, arrs, shapes))), ()
+    prob, batch = validate(*args, xp=np)
+    if key is not None and batch == ():
+        _SHAPES[key] = tuple(None if p is None else p.shape for p in prob)
+    return prob, batch
+
+
+def _values_ok(arrs) -> bool:
+    """The value checks of :func:`validate` for one problem (True: all pass)."""
+    if not all(np.isfinite(a).all() for a in arrs if a is not None):
+        return False
+    named = dict(zip(Problem._fields, arrs))
+    if any(named[k] is not None and not (named[k] > 0).all() for k in _POSITIVE):
+        return False
+    return bool(named["Wx"].any() or named["Wu"].any())
+
+
+def _reshaped(field: str, a, shape: tuple):
+    """``a`` as :func:`validate` reshapes it to ``shape`` (one problem)."""
+    if a.ndim == 0 and field in ("Wx", "Wu"):
+        return a * np.eye(shape[-1])
+    if a.ndim == 1 and shape[-2:] == (a.shape[0], 1):  # B or Bd given as a vector
+        a = a[:, None]
+    return np.broadcast_to(a, shape)
