@@ -4,7 +4,14 @@
         [--draws 64] [--ref-draws 2] [--modes every_step,cached,tracking]
         [--memory-draws 4096 --memory-steps 2000]
 
-(a) reference: hmc_jax.loops.reference (Python loop, cvxpy + Clarabel) on draws 0..R-1;
+(a) reference: hmc_jax.loops.reference (Python loop, cvxpy + Clarabel) on draws 0..R-1,
+after an untimed warm-up run (``reference_warmup_s``);
+(a') bare cvxpy: what a user would write instead of (a): for the LMI data each of (a)'s
+channel-steps solved (recorded as (a) runs), the same DPP problem's Parameters set and
+``problem.solve`` called, nothing else; one draw-step is one such solve per channel
+(three channels, three solves), so ``draw_steps_per_s_bare_cvxpy`` is
+1 / (channels x mean solve time). Each draw's bare loop runs right after its reference
+run, so both see the same machine load;
 (b) engine, lmi.resolve = "every_step", on draws 0..D-1 (the first R are (a)'s draws);
 (c) engine, "cached", and (d) "tracking" (path-following, the study's
 lmi.iterations_per_step), on the same draws.
@@ -13,7 +20,9 @@ channels) after compilation; the ratios are (b)/(a), (c)/(a) and (d)/(a), measur
 this one process. The default horizon, 1,000 steps (10 s), is representative of a
 campaign: a shorter one spends most of its steps before the 100-sample identification
 window fills and in the opening transient, which flatters ``cached`` and burdens
-``tracking`` (its re-solves are in the first 2 s). ``compile_s`` is the first call minus a second, compiled call. Agreement: the
+``tracking`` (its re-solves are in the first 2 s). ``ratio_*_bare`` is each mode's
+rate (the reference's too: ``ratio_reference_bare``) over the bare loop's.
+``compile_s`` is the first call minus a second, compiled call. Agreement: the
 largest difference of the per-draw metrics of (b) and (c) from (a) on the shared draws.
 Memory: ``peak_rss_mb`` of this process, and XLA's own memory analysis of the compiled
 program for --memory-draws x --memory-steps (compiled, not run).
@@ -27,8 +36,10 @@ import platform
 import resource
 import sys
 import time
+import warnings
 from pathlib import Path
 
+import cvxpy as cp
 import jax
 import numpy as np
 
@@ -41,6 +52,7 @@ from hmc_jax.campaign import draws as dispersions  # noqa: E402
 from hmc_jax.loops import engine, reference as simulate, settings as assemble  # noqa: E402
 from hmc_jax.models import noise  # noqa: E402
 from hmc_jax.campaign.records import outcome_rows  # noqa: E402
+from hmc_jax.lmi import _cvxpy  # noqa: E402  (the reference's own compiled problem)
 
 METRICS = ["alpha_err_deg", "phi_err_deg", "beta_max_deg", "max_abs_de_deg",
            "max_abs_da_deg", "max_abs_dr_deg", "max_abs_wx_deg_s", "max_abs_wy_deg_s",
@@ -66,6 +78,57 @@ def _engine(st, batch, resolve):
     return jax.tree_util.tree_map(np.asarray, out), first - second, second
 
 
+class _Recorder:
+    """Record the normalised LMI data of every cvxpy solve while installed (a wrapper
+    of ``_cvxpy.solve``: one list append a solve, nothing else)."""
+
+    def __init__(self):
+        self.calls, self._solve = [], _cvxpy.solve
+
+    def __enter__(self):
+        def recording(data, margin, solver_opts=None):
+            self.calls.append((data, margin, solver_opts))
+            return self._solve(data, margin, solver_opts)
+        _cvxpy.solve = recording
+        return self
+
+    def __exit__(self, *exc):
+        _cvxpy.solve = self._solve
+
+
+def _bare_inputs(calls):
+    """Per recorded solve: the compiled problem and its (Parameter, value) pairs, the
+    values already float64 arrays of the Parameter's shape (the bare loop only assigns)."""
+    out = []
+    for data, margin, opts in calls:
+        comp = _cvxpy.compiled(data)
+        pd_, pairs = comp.data, [(comp.margin, np.float64(margin))]
+        for name in pd_._fields:
+            par, val = getattr(pd_, name), getattr(data, name)
+            if par is None:
+                continue
+            for p, v in (zip(par, val) if isinstance(par, list) else [(par, val)]):
+                pairs.append((p, np.asarray(v, dtype=np.float64).reshape(p.shape)))
+        out.append((comp.problem, pairs, {**_cvxpy.DEFAULT_SOLVER_OPTS, **(opts or {})}))
+    return out
+
+
+def _bare_loop(inputs) -> float:
+    """Seconds for the bare cvxpy + Clarabel loop over ``inputs``: set, solve."""
+    with warnings.catch_warnings():  # "may be inaccurate": once around the loop
+        warnings.simplefilter("ignore", UserWarning)
+        t0 = time.perf_counter()
+        for problem, pairs, opts in inputs:
+            for p, v in pairs:
+                p.value = v
+            try:
+                problem.solve(solver=cp.CLARABEL, **opts)
+            except BaseException as exc:  # noqa: BLE001 - Clarabel's failures, as (a) has
+                if not _cvxpy._solver_failure(exc):
+                    raise
+        return time.perf_counter() - t0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", required=True)
@@ -85,18 +148,33 @@ def main(argv=None):
     studies = [dispersions.draw_study(st, table.iloc[i]) for i in range(R)]
     batch = dispersions.engine_draws(st, table, seed)
 
+    # Warm-up, untimed like the engine's compilation: the first solve of each LMI
+    # structure builds its DPP problem, the first identifier and plant calls compile
+    # (about 5 s in all, 5 % of a 1,000-step run); one run past the identifier's window.
     t0 = time.perf_counter()
-    ref = []
+    simulate.simulate(_short(studies[0], min(args.steps, st.identifier.window + 3)),
+                      noise_key=noise.run_key(seed, 0))
+    t_warm = time.perf_counter() - t0
+    ref, t_ref, t_bare, n_bare = [], 0.0, 0.0, 0
     for i in range(R):
-        run = simulate.simulate(studies[i], noise_key=noise.run_key(seed, i))
+        with _Recorder() as rec:
+            t0 = time.perf_counter()
+            run = simulate.simulate(studies[i], noise_key=noise.run_key(seed, i))
+            t_ref += time.perf_counter() - t0
         ref.append(metrics.compute(run.trajectory, studies[i]))
-    t_ref = time.perf_counter() - t0
+        inputs = _bare_inputs(rec.calls)
+        t_bare += _bare_loop(inputs)
+        n_bare += len(inputs)
     rate_ref = R * args.steps / t_ref
+    rate_bare = 1.0 / (len(st.channels) * t_bare / n_bare)
 
     res = {"study": args.study, "steps": args.steps, "horizon_s": args.steps * st.sim.dt_s,
            "draws_engine": D, "draws_reference": R,
            "device": str(jax.devices()[0]), "platform": platform.platform(),
-           "draw_steps_per_s_reference": rate_ref}
+           "draw_steps_per_s_reference": rate_ref, "reference_warmup_s": t_warm,
+           "draw_steps_per_s_bare_cvxpy": rate_bare, "bare_cvxpy_solves": n_bare,
+           "bare_cvxpy_ms_per_solve": 1e3 * t_bare / n_bare,
+           "ratio_reference_bare": rate_ref / rate_bare}
     modes = args.modes.split(",")
     for resolve in modes:
         out, compile_s, run_s = _engine(st, batch, resolve)
@@ -104,6 +182,7 @@ def main(argv=None):
         rate = D * args.steps / run_s
         res[f"draw_steps_per_s_{resolve}"] = rate
         res[f"ratio_{resolve}"] = rate / rate_ref
+        res[f"ratio_{resolve}_bare"] = rate / rate_bare
         res[f"compile_s_{resolve}"] = compile_s
         res[f"lmi_resolves_per_draw_{resolve}"] = float(rows["lmi_resolves"].mean())
         res[f"lmi_resolve_share_{resolve}"] = float(
@@ -139,7 +218,10 @@ def main(argv=None):
     # issue 8's targets on a 2-core CPU, and whether this run met them (a fact, not a
     # pass/fail of the script: the figures are reported either way)
     targets = {"ratio_tracking": (">=", 300.0), "ratio_every_step": (">=", 50.0),
-               "ratio_cached": (">=", 100.0), "compile_s": ("<=", 60.0)}
+               "ratio_cached": (">=", 100.0), "compile_s": ("<=", 60.0),
+               # issue 19's, against the bare loop (the reference within 1.3x of it)
+               "ratio_tracking_bare": (">=", 400.0), "ratio_every_step_bare": (">=", 40.0),
+               "ratio_reference_bare": (">=", 1 / 1.3)}
     res["targets"] = {k: {"target": f"{op} {v:g}", "value": res[k],
                           "met": bool(res[k] >= v if op == ">=" else res[k] <= v)}
                       for k, (op, v) in targets.items() if k in res}
