@@ -198,9 +198,10 @@ def _chol_solver(M, unroll: bool, refine: int = 2):
 def _max_step(Lis, dX, frac: float, bisect: int, unroll: bool):
     """``min(1, frac·α*)``, ``α*`` ≈ the largest ``α ≤ 1/frac`` with ``X + αΔX ≻ 0``.
 
-    ``Lis``: per group ``L⁻¹`` for ``X = LLᵀ``. Log-scale bisection between the
-    Frobenius bound (feasible) and ``1/frac``; each test checks the pivots of ``I + αD``,
-    ``D = L⁻¹ΔXL⁻ᵀ``, for every LMI.
+    ``Lis``: per group ``L⁻¹`` for ``X = LLᵀ``. ``α = 1/frac`` if it passes, else
+    ``bisect`` steps of log-scale bisection between the Frobenius bound (feasible) and
+    ``1/frac``; each test checks the pivots of ``I + αD``, ``D = L⁻¹ΔXL⁻ᵀ``, for every
+    LMI (``bisect + 1`` tests in all, in one loop).
     """
     Ds = [_sym(Li @ dXi @ jnp.swapaxes(Li, -1, -2)) for Li, dXi in zip(Lis, dX)]
     nrm = jnp.sqrt(sum(jnp.sum(D * D) for D in Ds))
@@ -213,14 +214,23 @@ def _max_step(Lis, dX, frac: float, bisect: int, unroll: bool):
             ok = ok & jnp.all(is_pd(jnp.eye(D.shape[-1]) + alpha * D, unroll))
         return ok
 
-    def body(_, lh):
-        lo_, hi_ = lh
-        mid = jnp.sqrt(lo_ * hi_)
+    def body(i, carry):
+        # Iteration 0 tests α = hi, the others bisect [lo, hi] unless hi passed (the
+        # result is that of bisecting first and testing hi last). The test at hi is in
+        # the loop so that its verdict is a loop-carried value: computed after the
+        # loop, XLA fused the whole pivot chain into each consumer of α (S + αΔS, ...)
+        # and recomputed it for every element of every block (docs/engine.md, "Where
+        # a tracking step's time went").
+        lo_, hi_, ok_hi = carry
+        first = i == 0
+        mid = jnp.where(first, hi_, jnp.sqrt(lo_ * hi_))
         f = feasible(mid)
-        return jnp.where(f, mid, lo_), jnp.where(f, hi_, mid)
+        ok_hi = jnp.where(first, f, ok_hi)
+        search = ~first & ~ok_hi
+        return (jnp.where(search & f, mid, lo_), jnp.where(search & ~f, mid, hi_), ok_hi)
 
-    lo, _ = jax.lax.fori_loop(0, bisect, body, (lo, hi))
-    return jnp.minimum(1.0, frac * jnp.where(feasible(hi), hi, lo))
+    lo, _, ok_hi = jax.lax.fori_loop(0, bisect + 1, body, (lo, hi, jnp.asarray(False)))
+    return jnp.minimum(1.0, frac * jnp.where(ok_hi, hi, lo))
 
 
 def _e(N: int, index: int, dtype):

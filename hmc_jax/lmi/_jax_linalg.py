@@ -86,13 +86,11 @@ def _tril_inverse_loop(L):
 def _cholesky_unrolled(F):
     """:func:`cholesky` unrolled over ``k``, updating only the trailing submatrix."""
     k = F.shape[-1]
-    ok = jnp.ones(F.shape[:-2], dtype=bool)
     A = F
     cols = []
     for j in range(k):
         piv = A[..., 0, 0]
         good = piv > 0.0
-        ok = ok & good
         col = A[..., :, 0] / jnp.sqrt(jnp.where(good, piv, 1.0))[..., None]  # (..., k-j)
         if j:
             col = jnp.concatenate([jnp.zeros(col.shape[:-1] + (j,), col.dtype), col], -1)
@@ -100,7 +98,13 @@ def _cholesky_unrolled(F):
         if j + 1 < k:
             c = col[..., j + 1 :]
             A = A[..., 1:, 1:] - c[..., :, None] * c[..., None, :]
-    return jnp.stack(cols, axis=-1), ok
+    L = jnp.stack(cols, axis=-1)
+    # ok from L's diagonal, L_jj = sqrt(piv) > 0 exactly when piv > 0 (else L_jj = piv
+    # ≤ 0, or NaN), not as an AND along the elimination: a flag that depends on the
+    # whole chain was fused into each consumer of it and the elimination recomputed
+    # there, per element (docs/engine.md, "Where a tracking step's time went"). The
+    # one difference: an infinite pivot gives L_jj = NaN, now "not ok".
+    return L, jnp.all(jnp.diagonal(L, axis1=-2, axis2=-1) > 0.0, axis=-1)
 
 
 def _is_pd_unrolled(F):
