@@ -9,10 +9,13 @@ Everything here is jittable and per instance (``jax.vmap`` adds batch axes). Str
 * :func:`normalise` — the jittable twin of ``_scaling.normalise`` (the same four
   steps, the same formulas; ``‖W‖₂`` by plain-jnp Jacobi instead of LAPACK's SVD).
 * :func:`pack` / :func:`unpack` — the decision vector ``v = (vech Q, vec Y, a, vech X)``.
-* :func:`affine_blocks` — every LMI matrix as ``F_i(v) = F_i0 + Σ_j v_j F_ij``, obtained
-  by evaluating the one problem definition ``_blocks.lmi_blocks`` at ``v = 0`` and at
-  the unit vectors (exact: the LMIs are affine in ``v``), grouped by matrix size so that
-  each group is one stacked array.
+* :func:`affine_blocks` — every LMI matrix as ``F_i(v) = F_i0 + Σ_j v_j F_ij``, in
+  closed form: one static gather from the data (``_jax_basis``, whose coefficients are
+  probed from the one problem definition ``_blocks.lmi_blocks`` once per structure),
+  grouped by matrix size so that each group is one stacked array;
+  :func:`affine_blocks_by_evaluation` — the same by evaluating ``lmi_blocks`` at
+  ``v = 0`` and at the unit vectors (exact: the LMIs are affine in ``v``), the
+  reference.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _jax_basis
 from ._blocks import LMIData, lmi_blocks
 from ._jax_linalg import eigvalsh
 from . import _scaling
@@ -130,6 +134,17 @@ def block_matrices(st: Structure, data: LMIData, v) -> dict[str, Any]:
 
 def affine_blocks(st: Structure, data: LMIData, margin):
     """Every LMI as an affine map ``F_i(v) = F_i0 + Σ_j v_j F_ij``, stacked by size.
+
+    In closed form (``_jax_basis``: one static gather from the data per instance; the
+    coefficients probed from ``lmi_blocks`` once per structure). Returns ``(groups,
+    names)`` as :func:`affine_blocks_by_evaluation`, which is its reference.
+    """
+    parts, names = _jax_basis.gather_blocks(st, data, margin)
+    return tuple(BlockGroup(F0=F0, Fz=Fz) for F0, Fz in parts), [list(n) for n in names]
+
+
+def affine_blocks_by_evaluation(st: Structure, data: LMIData, margin):
+    """:func:`affine_blocks` by evaluating the problem definition (the reference).
 
     The basis is exact: ``F_i0 = lmi_i(0) − margin·I`` and ``F_ij = lmi_i(e_j) −
     lmi_i(0)`` (``lmi_blocks`` with ``jnp.block``, at ``v = 0`` and, under ``vmap``, at

@@ -1,0 +1,197 @@
+"""The affine basis of every LMI in closed form: a static gather from the problem data.
+
+Every LMI matrix of ``_blocks.lmi_blocks`` (symmetrised) is affine in the normalised
+data ``d`` (the entries of ``A, B, x, Wx, Wu, Bd, c, Su, CA, CB`` in that order) and
+in the decision vector ``v``, with no product of two data entries and none of two
+variables::
+
+    F_i(v; d) = F_i0(d) + Σ_j v_j F_ij(d),   F_i0(d) = C_i0 + Σ_e d_e D_i0e,
+                                             F_ij(d) = C_ij + Σ_e d_e D_ije
+
+(``C``, ``D`` numbers: ``lmi_blocks`` multiplies data by variables and adds constants,
+nothing else). Evaluating ``lmi_blocks`` on numpy at ``v ∈ {0, e_j}`` and
+``d ∈ {0, e_e}``, once per problem structure, gives every coefficient exactly
+(``D_ije = F(e_j, e_e) − F(e_j, 0) − F(0, e_e) + F(0, 0)``; all are 0, ±1 or ±½ for
+the paper's problem). Most entries of the basis are then one data entry times a
+number, or a number: per instance the basis is ``coef · d_ext[index]`` summed over at
+most ``T`` terms (``T = 1`` for the paper's channel), one gather and one
+multiply-add, instead of ``lmi_blocks`` evaluated, under ``vmap``, at ``v = 0`` and at
+the ``N`` unit vectors (``_jax_problem.affine_blocks_by_evaluation``, kept as the
+reference: the two agree to the last bit on the paper's problem, tests/test_lmi_jax.py).
+
+``d_ext = (d, 1, 0)``: slot ``len(d)`` is the constant term, the last slot pads
+entries with fewer than ``T`` terms (coefficient 0 on the value 0, an exact no-op).
+The structure is probed with the data in general position afterwards: a future
+``lmi_blocks`` that is not bilinear is refused at trace time, not silently wrong.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._blocks import LMIData, lmi_blocks
+
+
+class _Plan(NamedTuple):
+    """Static gather plan of one group of LMIs of size ``k`` (numpy constants)."""
+
+    idx0: np.ndarray   # (T, nb·k·k) int: F0 entries' data slots
+    coef0: np.ndarray  # (T, nb·k·k) float
+    idxz: np.ndarray   # (T, N·nb·k·k)
+    coefz: np.ndarray  # (T, N·nb·k·k)
+    shape0: tuple      # (nb, k, k)
+    shapez: tuple      # (N, nb, k, k)
+
+
+#: data fields in the order of ``d`` (those that are None are absent from ``d``)
+_FIELDS = ("A", "B", "x", "Wx", "Wu", "Bd", "c", "Su", "CA", "CB")
+
+
+def field_shapes(st) -> list[tuple[str, tuple]]:
+    """``(name, shape)`` of every data field present in problems of structure ``st``."""
+    n, m, L = st.n, st.m, st.L
+    out = [("A", (L, n, n)), ("B", (L, n, m)), ("x", (n, 1)), ("Wx", (st.p, n)),
+           ("Wu", (st.q, m))]
+    if st.nd:
+        out += [("Bd", (n, st.nd)), ("c", ())]
+    if st.has_umax:
+        out.append(("Su", (m, m)))
+    if st.r:
+        out += [("CA", (L, st.r, n)), ("CB", (L, st.r, m))]
+    return out
+
+
+def _data_of(st, dvec: np.ndarray) -> LMIData:
+    fields, pos = {}, 0
+    for name, shape in field_shapes(st):
+        size = int(np.prod(shape)) if shape else 1
+        fields[name] = dvec[pos:pos + size].reshape(shape)
+        pos += size
+    return LMIData(**fields)
+
+
+def _unpack_np(st, v):
+    n, m = st.n, st.m
+    i, j = np.triu_indices(n)
+    nq = len(i)
+    Q = np.zeros((n, n))
+    Q[i, j] = v[:nq]
+    Q[j, i] = v[:nq]
+    Y = v[nq:nq + m * n].reshape(m, n)
+    a = v[st.a_index]
+    X = None
+    if st.has_umax:
+        i, j = np.triu_indices(m)
+        X = np.zeros((m, m))
+        X[i, j] = v[st.a_index + 1:]
+        X[j, i] = v[st.a_index + 1:]
+    return Q, Y, a, X
+
+
+def _blocks_np(st, v, dvec) -> dict[str, np.ndarray]:
+    Q, Y, a, X = _unpack_np(st, v)
+    out = lmi_blocks(_data_of(st, dvec), Q, Y, a, X, bmat=np.block)
+    return {k: (M + M.T) / 2 for k, M in out.items()}
+
+
+def n_data(st) -> int:
+    """Length of ``d``."""
+    return sum(int(np.prod(s)) if s else 1 for _, s in field_shapes(st))
+
+
+def _gather_plan(coefs: np.ndarray):
+    """``coefs`` (size, Dn + 1): per entry its data and constant coefficients → a
+    ``(T, size)`` index/coefficient pair (padding: slot ``Dn + 1``, coefficient 0)."""
+    size, slots = coefs.shape
+    nz = coefs != 0.0
+    T = max(1, int(nz.sum(axis=1).max()))
+    idx = np.full((T, size), slots, dtype=np.int32)  # slots == Dn + 1: the zero slot
+    coef = np.zeros((T, size))
+    for e in range(size):
+        for t, s in enumerate(np.flatnonzero(nz[e])):
+            idx[t, e], coef[t, e] = s, coefs[e, s]
+    return idx, coef
+
+
+@lru_cache(maxsize=None)
+def plan(st) -> tuple[tuple[_Plan, ...], tuple[tuple[str, ...], ...]]:
+    """Per group (sizes ascending, as ``affine_blocks``) the static gather plan, and
+    the names of the LMIs each group stacks; computed once per structure."""
+    N, Dn = st.n_vars, n_data(st)
+    zero_v, zero_d = np.zeros(N), np.zeros(Dn)
+    base = _blocks_np(st, zero_v, zero_d)
+    names = list(base)
+    at_e = [_blocks_np(st, zero_v, np.eye(Dn)[e]) for e in range(Dn)]
+    at_j = [_blocks_np(st, np.eye(N)[j], zero_d) for j in range(N)]
+    at_je = [[_blocks_np(st, np.eye(N)[j], np.eye(Dn)[e]) for e in range(Dn)]
+             for j in range(N)]
+    plans, group_names = [], []
+    for k in sorted({M.shape[-1] for M in base.values()}):
+        keys = [nm for nm in names if base[nm].shape[-1] == k]
+        nb = len(keys)
+        c0 = np.zeros((nb, k, k, Dn + 1))
+        cz = np.zeros((N, nb, k, k, Dn + 1))
+        for b, nm in enumerate(keys):
+            c0[b, ..., Dn] = base[nm]
+            for e in range(Dn):
+                c0[b, ..., e] = at_e[e][nm] - base[nm]
+            for j in range(N):
+                cz[j, b, ..., Dn] = at_j[j][nm] - base[nm]
+                for e in range(Dn):
+                    cz[j, b, ..., e] = (at_je[j][e][nm] - at_j[j][nm] - at_e[e][nm]
+                                        + base[nm])
+        i0, k0 = _gather_plan(c0.reshape(-1, Dn + 1))
+        iz, kz = _gather_plan(cz.reshape(-1, Dn + 1))
+        plans.append(_Plan(i0, k0, iz, kz, (nb, k, k), (N, nb, k, k)))
+        group_names.append(tuple(keys))
+    plans, group_names = tuple(plans), tuple(group_names)
+    _check_bilinear(st, plans, group_names)
+    return plans, group_names
+
+
+def _check_bilinear(st, plans, group_names) -> None:
+    """The plan reproduces ``lmi_blocks`` at a point in general position (else
+    ``lmi_blocks`` is not bilinear in (data, v) and the plan would be wrong)."""
+    rng = np.random.default_rng(0)
+    v, dvec = rng.normal(size=st.n_vars), rng.normal(size=n_data(st))
+    ref = _blocks_np(st, v, dvec)
+    dext = np.concatenate([dvec, [1.0, 0.0]])
+    for p, keys in zip(plans, group_names):
+        F0 = (p.coef0 * dext[p.idx0]).sum(0).reshape(p.shape0)
+        Fz = (p.coefz * dext[p.idxz]).sum(0).reshape(p.shapez)
+        F = F0 + np.einsum("j,jbkl->bkl", v, Fz)
+        for b, nm in enumerate(keys):
+            err = np.max(np.abs(F[b] - ref[nm])) / (1.0 + np.max(np.abs(ref[nm])))
+            if not err < 1e-12:
+                raise AssertionError(f"lmi_blocks is not bilinear in (data, v) for {nm!r}"
+                                     f" (closed-form basis off by {err:.2e}); use "
+                                     "affine_blocks_by_evaluation")
+
+
+def flat_data(st, data: LMIData):
+    """``d_ext = (d, 1, 0)`` of one instance (jnp)."""
+    parts = [jnp.ravel(jnp.asarray(getattr(data, name))) for name, _ in field_shapes(st)]
+    return jnp.concatenate(parts + [jnp.ones(1), jnp.zeros(1)])
+
+
+def gather_blocks(st, data: LMIData, margin) -> tuple[list[Any], tuple]:
+    """Per group ``(F0 − margin·I, Fz)`` of one instance, and the group names."""
+    plans, names = plan(st)
+    dext = flat_data(st, data)
+    out = []
+    for p in plans:
+        F0 = _combine(dext, p.idx0, p.coef0).reshape(p.shape0)
+        Fz = _combine(dext, p.idxz, p.coefz).reshape(p.shapez)
+        out.append((F0 - margin * jnp.eye(p.shape0[-1]), Fz))
+    return out, names
+
+
+def _combine(dext, idx, coef):
+    """``Σ_t coef[t] · dext[idx[t]]`` (static idx, coef)."""
+    acc = coef[0] * dext[idx[0]]
+    for t in range(1, idx.shape[0]):
+        acc = acc + coef[t] * dext[idx[t]]
+    return acc
