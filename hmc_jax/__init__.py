@@ -24,8 +24,9 @@ tests/test_layers.py checks it and this map against the tree.
                    ``lmi/__init__``; ``lmi.pieces`` for benchmarks)
     ``_blocks`` the LMI matrices (one definition) · ``_validate`` inputs · ``_scaling``
     · ``_api`` ``robust_gain`` · ``_cvxpy`` the reference (DPP) · ``_result`` statuses
-    and certificates · ``_jax_problem``, ``_jax_linalg``, ``_jax_ipm``, ``_jax_batch``,
-    ``_jax_api`` the JAX interior point · ``_jax_track`` path following across steps
+    and certificates · ``_jax_problem``, ``_jax_basis`` (the affine basis in closed
+    form), ``_jax_linalg``, ``_jax_ipm``, ``_jax_batch``, ``_jax_api`` the JAX interior
+    point · ``_jax_track`` path following across steps
 - ``loops``        the two closed loops and what they share
     ``settings`` study → radian settings of both loops · ``controller`` one channel's
     step (reference) · ``reference`` the single-run loop (Python, cvxpy) ·
