@@ -139,7 +139,11 @@ def trace_thunks(compiled, args, *, reps: int, instances: int, top: int = 15,
     rows = [{"thunk": name, "us": d * scale, "fusion_body": sizes.get(name),
              "scope": "/".join(scopes.get(name, "").split("/")[1:])[-120:]}
             for name, d in tot.most_common(top)]
-    return {"thunks_total_us": sum(tot.values()) * scale, "top_thunks": rows}
+    # a while thunk's time includes the thunks of its body, which are events of their
+    # own: the total leaves the loops out so that nothing is counted twice
+    flat = sum(d for name, d in tot.items() if not re.match(r"while(\.|$)", name))
+    return {"thunks_total_us": flat * scale, "top_thunks": rows,
+            "note": "a while row includes its body's rows; the total counts no while row"}
 
 
 def best_time(f, *args, reps: int) -> float:

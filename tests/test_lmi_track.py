@@ -123,3 +123,42 @@ def test_a_jump_in_the_data_is_not_certified_silently(compiled):
     p, rr = _as_result((A, B, x2, umax, ymax), r)
     for i in np.where(np.asarray(r.certified))[0]:
         assert _numpy_min_eig(p, i, rr) > 0.0
+
+
+@pytest.mark.timeout(600)
+def test_tracking_step_is_differentiable_by_jvp(compiled):
+    """``jax.jvp`` through one tracking step (closed-form basis, Newton step, step-length
+    loop, pivot certificate, gain) is finite and matches central differences of the
+    gain ``K`` and the bound ``a`` in the state ``x`` (the step lengths are piecewise
+    constant in the data, so away from a switch the derivative is that of a smooth map;
+    the instances whose step lengths differ at ``x ± h`` are left out and counted).
+    h = 1e-4 of the state's size: measured, the central-difference error is then
+    ≤ 6e-7 relative on these instances (truncation O(h²) above, rounding noise of the
+    ill-conditioned Newton system below: 2e-4 at h = 1e-6)."""
+    solve, start, step = compiled
+    inst, args, res, W1 = _converged(solve)
+    T1 = start(*args, W1)
+    A, B, x, u, y = args
+    rng = np.random.default_rng(7)
+    dx = jnp.asarray(rng.normal(size=np.shape(x)) * np.abs(np.asarray(x)).max(axis=1,
+                                                                              keepdims=True))
+
+    def f(xx):
+        r, _ = step(A, B, xx, u, y, T1)
+        return r.K, r.a, r.steps
+
+    (K, a, steps), (dK, da, _) = jax.jvp(f, (x,), (dx,))
+    assert np.all(np.isfinite(np.asarray(dK))) and np.all(np.isfinite(np.asarray(da)))
+    h = 1e-4
+    Kp, ap, sp = f(x + h * dx)
+    Km, am, sm = f(x - h * dx)
+    same = np.all(np.asarray(sp) == np.asarray(sm), axis=1) & np.all(
+        np.asarray(sp) == np.asarray(steps), axis=1)
+    assert same.sum() >= N // 2, f"step lengths switched on {N - same.sum()} of {N}"
+    fd_K = (np.asarray(Kp) - np.asarray(Km)) / (2 * h)
+    fd_a = (np.asarray(ap) - np.asarray(am)) / (2 * h)
+    for i in np.flatnonzero(same):
+        np.testing.assert_allclose(np.asarray(dK)[i], fd_K[i], rtol=1e-5,
+                                   atol=1e-5 * np.abs(fd_K[i]).max())
+        np.testing.assert_allclose(np.asarray(da)[i], fd_a[i], rtol=1e-5,
+                                   atol=1e-8 * abs(float(np.asarray(a)[i])))

@@ -22,7 +22,7 @@ import numpy as np
 
 from . import _jax_ipm
 from ._jax_ipm import IPMConfig
-from ._jax_linalg import is_pd, min_eig, spd_solve
+from ._jax_linalg import min_eig, pd_verdict, spd_solve
 from ._jax_problem import (
     JaxProblem,
     affine_blocks,
@@ -155,13 +155,14 @@ def certificate_jax(st, data, v, sweeps: int):
     return names, jnp.stack([eig[nm] for nm in names])
 
 
-def _pivots_pd(st, data, v, unroll: bool):
-    """Every LMI matrix (no margin) and ``Q̃`` at ``v`` has positive Cholesky pivots."""
+def _pivots_pd(st, data, v):
+    """Every LMI matrix (no margin) and ``Q̃`` at ``v`` has positive Cholesky pivots
+    (``pd_verdict``: the loop form, so the verdict is not recomputed in its consumers)."""
     mats = block_matrices(st, data, v)
     mats["Q"] = unpack(st, v)[0]
     ok = jnp.all(jnp.isfinite(v))
     for M in mats.values():
-        ok = ok & jnp.all(is_pd(jnp.where(jnp.isfinite(M), M, -1.0), unroll))
+        ok = ok & jnp.all(pd_verdict(jnp.where(jnp.isfinite(M), M, -1.0)))
     return ok
 
 
@@ -180,7 +181,7 @@ def still_feasible(problem: JaxProblem, Q, Y, a, X0, config: JaxConfig = JaxConf
     st = structure(problem)
     data, s, w = normalise(problem, config.x_floor)
     v = _normalised_point(st, problem, Q, Y, a, X0, s, w)
-    return _pivots_pd(st, data, v, config.ipm.unroll)
+    return _pivots_pd(st, data, v)
 
 
 def _normalised_point(st, prob: JaxProblem, Q, Y, a, X0, s, w):
@@ -247,7 +248,7 @@ def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig())
     # reported (``min_eig``); where nobody reads them (the engine) XLA drops them.
     _, eigs = certificate_jax(st, data, v, ic.jacobi_sweeps)
     lam = jnp.min(eigs)
-    pd = _pivots_pd(st, data, v, ic.unroll)
+    pd = _pivots_pd(st, data, v)
     Qn, Yn, an, Xn = unpack(st, v)
     K, okK = spd_solve(Qn, Yn, ic.unroll)  # rows of K = Ỹ Q̃⁻¹ (Q̃ symmetric)
     finite = jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(K))

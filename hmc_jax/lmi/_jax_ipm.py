@@ -45,7 +45,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._jax_linalg import cholesky, is_pd, min_eig, tril_inverse
+from ._jax_linalg import cholesky, is_pd, min_eig, pd_verdict, tril_inverse
 
 
 class IPMConfig(NamedTuple):
@@ -258,7 +258,7 @@ def init_state(groups, v0, warm, Z_warm, Z_ok, cfg: IPMConfig, a_index: int) -> 
 
     F = _ev(groups, v0)
     u = cfg.unroll
-    pd = jnp.all(jnp.stack([jnp.all(is_pd(Fi, u)) for Fi in F]))
+    pd = jnp.all(jnp.stack([jnp.all(pd_verdict(Fi)) for Fi in F]))
     lam = jnp.min(jnp.stack([jnp.min(min_eig(Fi, cfg.start_sweeps)) for Fi in F]))
     shift = jnp.where(pd, 0.0, (1.0 + cfg.start_delta) * jnp.maximum(-lam, 1e-12))
     Sw = tuple(Fi + shift * E for Fi, E in zip(F, eyes))
@@ -267,7 +267,7 @@ def init_state(groups, v0, warm, Z_warm, Z_ok, cfg: IPMConfig, a_index: int) -> 
         jnp.min(2.0 * jnp.diagonal(Fi, axis1=-2, axis2=-1) - jnp.sum(jnp.abs(Fi), -1))
         for Fi in F]))
     shift_g = cfg.start_delta * (1.0 + jnp.abs(gersh)) - jnp.minimum(gersh, 0.0)
-    pd_w = jnp.all(jnp.stack([jnp.all(is_pd(Si, u)) for Si in Sw]))
+    pd_w = jnp.all(jnp.stack([jnp.all(pd_verdict(Si)) for Si in Sw]))
     Sw = tuple(jnp.where(pd_w, Si, Fi + shift_g * E) for Si, Fi, E in zip(Sw, F, eyes))
 
     fac, _ = _inv_factors(Sw, u)

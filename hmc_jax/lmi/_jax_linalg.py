@@ -150,6 +150,21 @@ def is_pd(F, unroll: bool = True):
     return (_is_pd_unrolled if unroll else _is_pd_loop)(F)
 
 
+def pd_verdict(F):
+    """:func:`is_pd` for a verdict that selects between large arrays (a certificate, a
+    warm start's validity): always the loop form, whatever ``unroll`` says elsewhere.
+
+    Unrolled, the elimination is a chain of slices and elementwise operations ending in
+    one boolean; XLA fused that chain into each consumer of the boolean — a
+    ``where(ok, S_new, S_old)`` over (n, k, k) blocks — and recomputed it for every
+    element (measured: three such fusions of 1,139 instructions took 70 of the 224 µs
+    of an engine tracking step, docs/engine.md). In a ``lax.fori_loop`` the verdict is
+    a loop-carried value, computed once. Same operations as the unrolled form on the
+    trailing submatrix, so the same pivots.
+    """
+    return _is_pd_loop(F)
+
+
 def tril_inverse(L, unroll: bool = True):
     """``L⁻¹`` of a lower-triangular (..., k, k) ``L`` with nonzero diagonal."""
     return (_tril_inverse_unrolled if unroll else _tril_inverse_loop)(L)

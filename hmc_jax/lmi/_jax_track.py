@@ -49,7 +49,7 @@ import jax.numpy as jnp
 
 from . import _jax_ipm as ipm
 from ._jax_api import WarmStart, _normalised_point
-from ._jax_linalg import cholesky, is_pd, spd_solve, tril_inverse
+from ._jax_linalg import cholesky, pd_verdict, spd_solve, tril_inverse
 from ._jax_problem import (JaxProblem, affine_blocks, barrier_parameter, evaluate,
                            structure, unpack, normalise)
 from ._scaling import X_FLOOR
@@ -174,7 +174,7 @@ def from_warm(problem: JaxProblem, warm: WarmStart,
     _, Z = _rescaled(groups, (), warm.Z, jnp.where(warm.s > 0, warm.s, s) / s)
     ok = warm.valid & jnp.all(jnp.isfinite(v))
     for X in S + Z:
-        ok = ok & jnp.all(is_pd(jnp.where(jnp.isfinite(X), X, -1.0), config.unroll))
+        ok = ok & jnp.all(pd_verdict(jnp.where(jnp.isfinite(X), X, -1.0)))
     v, S, Z, ok, _ = _iterate(groups, v, S, Z, ok, config.recentre, st.a_index, config)
     Qn, Yn, an, Xn = unpack(st, v)
     return TrackState(Q=s**2 * Qn, Y=s**2 * Yn, a=w**2 * s**2 * an, X0=_x0(st, problem, Xn),
@@ -243,7 +243,7 @@ def step(problem: JaxProblem, state: TrackState, config: TrackConfig = TrackConf
     certified = healthy
     for Fi in F:  # F_i(v) + margin·I: the LMI itself, without the solver's margin
         eye = jnp.eye(Fi.shape[-1], dtype=Fi.dtype)
-        certified = certified & jnp.all(is_pd(Fi + config.margin * eye, config.unroll))
+        certified = certified & jnp.all(pd_verdict(Fi + config.margin * eye))
     Qn, Yn, an, Xn = unpack(st, v)
     K, okK = spd_solve(Qn, Yn, config.unroll)
     certified = certified & okK & jnp.all(jnp.isfinite(K))
