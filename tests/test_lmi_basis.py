@@ -77,7 +77,7 @@ def test_closed_form_basis_equals_evaluated_basis(name):
     Q, Y, a, X = (None if t is None else np.asarray(t) for t in unpack(st, jnp.asarray(v)))
     ref_np = lmi_blocks(jax.tree_util.tree_map(np.asarray, data), Q, Y, a, X, bmat=np.block)
     for g, keys in zip(groups, names):
-        F = np.asarray(g.F0) + np.einsum("j,jbkl->bkl", v, np.asarray(g.Fz))
+        F = np.asarray(g.F0) + np.einsum("j,bjkl->bkl", v, np.asarray(g.Fz))
         for b, nm in enumerate(keys):
             M = (ref_np[nm] + ref_np[nm].T) / 2
             np.testing.assert_allclose(F[b], M, rtol=1e-12, atol=1e-12 * np.abs(M).max())

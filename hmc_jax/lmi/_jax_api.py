@@ -212,7 +212,7 @@ def _rescale_dual(groups, Z, rho):
     """
     out = []
     for g, Zi in zip(groups, Z):
-        dep = jnp.any(jnp.diagonal(g.Fz, axis1=-2, axis2=-1) != 0.0, axis=0)  # (nb, k)
+        dep = jnp.any(jnp.diagonal(g.Fz, axis1=-2, axis2=-1) != 0.0, axis=1)  # (nb, k)
         t = jnp.where(dep, rho, 1.0)
         out.append(rho**2 * Zi / (t[..., :, None] * t[..., None, :]))
     return tuple(out)

@@ -43,7 +43,7 @@ class _Plan(NamedTuple):
     idxz: np.ndarray   # (T, N·nb·k·k)
     coefz: np.ndarray  # (T, N·nb·k·k)
     shape0: tuple      # (nb, k, k)
-    shapez: tuple      # (N, nb, k, k)
+    shapez: tuple      # (nb, N, k, k)
 
 
 #: data fields in the order of ``d`` (those that are None are absent from ``d``)
@@ -133,19 +133,19 @@ def plan(st) -> tuple[tuple[_Plan, ...], tuple[tuple[str, ...], ...]]:
         keys = [nm for nm in names if base[nm].shape[-1] == k]
         nb = len(keys)
         c0 = np.zeros((nb, k, k, Dn + 1))
-        cz = np.zeros((N, nb, k, k, Dn + 1))
+        cz = np.zeros((nb, N, k, k, Dn + 1))
         for b, nm in enumerate(keys):
             c0[b, ..., Dn] = base[nm]
             for e in range(Dn):
                 c0[b, ..., e] = at_e[e][nm] - base[nm]
             for j in range(N):
-                cz[j, b, ..., Dn] = at_j[j][nm] - base[nm]
+                cz[b, j, ..., Dn] = at_j[j][nm] - base[nm]
                 for e in range(Dn):
-                    cz[j, b, ..., e] = (at_je[j][e][nm] - at_j[j][nm] - at_e[e][nm]
+                    cz[b, j, ..., e] = (at_je[j][e][nm] - at_j[j][nm] - at_e[e][nm]
                                         + base[nm])
         i0, k0 = _gather_plan(c0.reshape(-1, Dn + 1))
         iz, kz = _gather_plan(cz.reshape(-1, Dn + 1))
-        plans.append(_Plan(i0, k0, iz, kz, (nb, k, k), (N, nb, k, k)))
+        plans.append(_Plan(i0, k0, iz, kz, (nb, k, k), (nb, N, k, k)))
         group_names.append(tuple(keys))
     plans, group_names = tuple(plans), tuple(group_names)
     _check_bilinear(st, plans, group_names)
@@ -162,7 +162,7 @@ def _check_bilinear(st, plans, group_names) -> None:
     for p, keys in zip(plans, group_names):
         F0 = (p.coef0 * dext[p.idx0]).sum(0).reshape(p.shape0)
         Fz = (p.coefz * dext[p.idxz]).sum(0).reshape(p.shapez)
-        F = F0 + np.einsum("j,jbkl->bkl", v, Fz)
+        F = F0 + np.einsum("j,bjkl->bkl", v, Fz)
         for b, nm in enumerate(keys):
             err = np.max(np.abs(F[b] - ref[nm])) / (1.0 + np.max(np.abs(ref[nm])))
             if not err < 1e-12:

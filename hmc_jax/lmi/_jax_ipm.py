@@ -16,12 +16,13 @@ Newton equations of ``S Z = σμI, R_p = R_d = 0`` in the HKM form::
 
 with Mehrotra's predictor-corrector: the predictor has ``σ = 0, D = 0``; the corrector
 ``σ = (μ_aff/μ)³`` and ``D = ΔS_aff ΔZ_aff``. Everything is closed form (the LMIs are
-affine in ``v``): per LMI one Cholesky of ``S_i``, ``2N`` small products for the Schur
-complement ``M`` and an ``N×N`` Cholesky, with iterative refinement. Step lengths: the
-largest ``α ≤ 1`` keeping ``S + αΔS`` (``Z + αΔZ``) positive definite, times
-``step_frac``, found by log-scale bisection between the always-feasible Frobenius bound
-``1/‖D‖_F`` and ``1/step_frac``, each test a pivot check of ``I + αD`` for
-``D = L⁻¹ΔL⁻ᵀ`` (``S = LLᵀ``) on every LMI at once. A full primal step zeroes
+affine in ``v``): per LMI one Cholesky of ``S_i`` and of ``Z_i``, the Schur complement
+``M`` as a Gram matrix of ``L⁻¹F_ijR`` (``S = LLᵀ``, ``Z = RRᵀ``) and an ``N×N``
+Cholesky, with iterative refinement. Step lengths: the largest ``α ≤ 1`` keeping
+``S + αΔS`` (``Z + αΔZ``) positive definite, times ``step_frac``, found by log-scale
+bisection between the always-feasible Frobenius bound ``1/‖D‖_F`` and ``1/step_frac``,
+each test a pivot check of ``I + αD`` for ``D = L⁻¹ΔL⁻ᵀ`` (``S = LLᵀ``) on every LMI at
+once. A full primal step zeroes
 ``R_p`` for good: from then on ``F(v) = S ≻ 0``.
 
 Termination (per instance, inside a fixed budget): converged when ``R_p``, ``R_d`` and
@@ -131,16 +132,16 @@ RIDGE = 1e-12
 
 
 def _ev(groups, v):
-    return tuple(g.F0 + jnp.einsum("j,jbkl->bkl", v, g.Fz) for g in groups)
+    return tuple(g.F0 + jnp.einsum("j,bjkl->bkl", v, g.Fz) for g in groups)
 
 
 def _lin(groups, dv):
-    return tuple(jnp.einsum("j,jbkl->bkl", dv, g.Fz) for g in groups)
+    return tuple(jnp.einsum("j,bjkl->bkl", dv, g.Fz) for g in groups)
 
 
 def _adj(groups, X):
     """``𝒜*(X)_j = Σ_i tr(F_ij X_i)`` (``X`` may be nonsymmetric: ``F_ij`` is symmetric)."""
-    return sum(jnp.einsum("jbkl,bkl->j", g.Fz, Xi) for g, Xi in zip(groups, X))
+    return sum(jnp.einsum("bjkl,bkl->j", g.Fz, Xi) for g, Xi in zip(groups, X))
 
 
 def _tr(X, Y):
@@ -162,13 +163,23 @@ def _inv_factors(S, unroll: bool):
     return out, ok
 
 
-def _schur(groups, Sinv, Z):
-    """``M_jk = Σ_i tr(F_ij S_i⁻¹ F_ik Z_i)`` (symmetric positive definite)."""
+def _schur(groups, LiS, LZ):
+    """``M_jk = Σ_i tr(F_ij S_i⁻¹ F_ik Z_i)`` as a Gram matrix ``M = Σ_i G_i G_iᵀ``.
+
+    With ``S = LLᵀ`` and ``Z = RRᵀ``: ``tr(F_j S⁻¹ F_k Z) = ⟨L⁻¹F_jR, L⁻¹F_kR⟩_F``, so
+    ``G_ij = vec(L⁻¹ F_ij R)`` (``LiS``: the ``L⁻¹``; ``LZ``: the ``R``). Symmetric
+    positive semidefinite by construction, and every product has the batch axes
+    (instances, LMIs) leading: ``F_ij R`` as one ``(N·k) × k`` product, ``L⁻¹ ·`` and the
+    Gram product as batched matmuls (3·N·k³ flops per block, as the three-product
+    ``S⁻¹F_jZ`` form, but 2.8× faster measured at 750 instances; docs/engine.md).
+    """
     M = 0.0
-    for g, Si, Zi in zip(groups, Sinv, Z):
-        T = jnp.einsum("bkl,jblm,bmn->jbkn", Si, g.Fz, Zi)  # S⁻¹ F_j Z
-        M = M + jnp.einsum("jbkn,ibkn->ji", T, g.Fz)
-    return (M + M.T) / 2.0
+    for g, Li, R in zip(groups, LiS, LZ):
+        H = jnp.einsum("bjlm,bmn->bjln", g.Fz, R)  # F_j R
+        G = jnp.einsum("bkl,bjln->bjkn", Li, H)  # L⁻¹ F_j R
+        G = G.reshape(G.shape[:2] + (-1,))
+        M = M + jnp.sum(jnp.einsum("bjx,bix->bji", G, G), axis=0)
+    return M
 
 
 def _chol_solver(M, unroll: bool, refine: int = 2):
@@ -250,7 +261,7 @@ def init_state(groups, v0, warm, Z_warm, Z_ok, cfg: IPMConfig, a_index: int) -> 
     N = v0.shape[0]
     c = _e(N, a_index, v0.dtype)
     nu = sum(g.F0.shape[0] * g.F0.shape[1] for g in groups)
-    fn = jnp.sqrt(sum(jnp.sum(g.Fz ** 2, axis=(1, 2, 3)) for g in groups))  # (N,)
+    fn = jnp.sqrt(sum(jnp.sum(g.Fz ** 2, axis=(0, 2, 3)) for g in groups))  # (N,)
     f0 = jnp.sqrt(sum(jnp.sum(g.F0 ** 2) for g in groups))
     xi = jnp.maximum(10.0, nu * jnp.max((1.0 + jnp.abs(c)) / (1.0 + fn)))
     zeta = jnp.maximum(jnp.maximum(10.0, jnp.max(fn)), f0)
@@ -320,8 +331,11 @@ def step(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int) -> IPMStat
     fac, okS = _inv_factors(st.S, u)
     LiS = [f[0] for f in fac]
     Sinv = [f[1] for f in fac]
-    LiZ = [tril_inverse(cholesky(Zi, u)[0], u) for Zi in st.Z]
-    solve, okM = _chol_solver(_schur(groups, Sinv, st.Z), u)
+    facZ = [cholesky(Zi, u) for Zi in st.Z]
+    LZ = [R for R, _ in facZ]
+    okZ = jnp.all(jnp.stack([jnp.all(o) for _, o in facZ]))
+    LiZ = [tril_inverse(R, u) for R in LZ]
+    solve, okM = _chol_solver(_schur(groups, LiS, LZ), u)
     base = -c - _adj(groups, tuple(Si @ R @ Zi for Si, R, Zi in zip(Sinv, Rp, st.Z)))
     adj_Sinv = _adj(groups, Sinv)
 
@@ -357,7 +371,8 @@ def step(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int) -> IPMStat
             jnp.zeros_like(mu), jnp.zeros_like(mu), jnp.zeros_like(mu))
     _, _, dv, dS, dZ, ap, ad, sigma = jax.lax.fori_loop(0, 2, half, init)
 
-    healthy = okS & okM & jnp.all(jnp.isfinite(dv)) & jnp.isfinite(ap) & jnp.isfinite(ad)
+    healthy = (okS & okZ & okM & jnp.all(jnp.isfinite(dv)) & jnp.isfinite(ap)
+               & jnp.isfinite(ad))
     move = ~st.done & ~converged & ~farkas & healthy
     ap = jnp.where(move, ap, 0.0)
     ad = jnp.where(move, ad, 0.0)

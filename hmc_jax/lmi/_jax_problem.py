@@ -119,10 +119,11 @@ def unpack(st: Structure, v):
 
 
 class BlockGroup(NamedTuple):
-    """LMIs of one size ``k``: ``F(z) = F0 + Σ_j z_j Fz[j]`` (stacked over LMIs)."""
+    """LMIs of one size ``k``: ``F(z) = F0 + Σ_j z_j Fz[:, j]`` (stacked over LMIs)."""
 
     F0: Any  # (nb, k, k)
-    Fz: Any  # (N, nb, k, k)  N = length of the decision vector z
+    Fz: Any  # (nb, N, k, k)  N = length of the decision vector z; LMI leading, so that
+    #          under vmap the batch axes (instances, LMIs) lead every product's operands
 
 
 def block_matrices(st: Structure, data: LMIData, v) -> dict[str, Any]:
@@ -159,7 +160,7 @@ def affine_blocks_by_evaluation(st: Structure, data: LMIData, margin):
     for k in sorted({M.shape[-1] for M in zero.values()}):
         keys = [nm for nm, M in zero.items() if M.shape[-1] == k]
         F0 = jnp.stack([zero[nm] for nm in keys])  # (nb, k, k)
-        Fz = jnp.stack([unit[nm] for nm in keys], axis=1) - F0[None]  # (N, nb, k, k)
+        Fz = jnp.stack([unit[nm] for nm in keys], axis=0) - F0[:, None]  # (nb, N, k, k)
         groups.append(BlockGroup(F0=F0 - margin * jnp.eye(k), Fz=Fz))
         names.append(keys)
     return tuple(groups), names
@@ -167,7 +168,7 @@ def affine_blocks_by_evaluation(st: Structure, data: LMIData, margin):
 
 def evaluate(groups, z):
     """``F(z)`` for every group: a tuple of (nb, k, k) arrays."""
-    return tuple(g.F0 + jnp.einsum("j,jbkl->bkl", z, g.Fz) for g in groups)
+    return tuple(g.F0 + jnp.einsum("j,bjkl->bkl", z, g.Fz) for g in groups)
 
 
 def barrier_parameter(groups) -> int:

@@ -120,7 +120,7 @@ def _dep_scale(groups, rho):
     """Per group the congruence scale ``t`` (nb, k) of a state-scale change ``ρ``."""
     out = []
     for g in groups:
-        dep = jnp.any(jnp.diagonal(g.Fz, axis1=-2, axis2=-1) != 0.0, axis=0)
+        dep = jnp.any(jnp.diagonal(g.Fz, axis1=-2, axis2=-1) != 0.0, axis=1)
         out.append(jnp.where(dep, rho, 1.0))
     return out
 
@@ -192,7 +192,7 @@ def _newton(groups, v, S, Z, nu: int, a_index: int, config: TrackConfig):
     LZ = [cholesky(Zi, u) for Zi in Z]
     okZ = jnp.all(jnp.stack([jnp.all(o) for _, o in LZ]))
     LiZ = [tril_inverse(L, u) for L, _ in LZ]
-    solve, okM = ipm._chol_solver(ipm._schur(groups, Sinv, Z), u)
+    solve, okM = ipm._chol_solver(ipm._schur(groups, LiS, [R for R, _ in LZ]), u)
     mu_t = config.gap_target * jnp.abs(v[a_index]) / nu
     rhs = (mu_t * ipm._adj(groups, Sinv) - c
            - ipm._adj(groups, tuple(Si @ R @ Zi for Si, R, Zi in zip(Sinv, Rp, Z))))
