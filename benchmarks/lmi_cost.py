@@ -128,8 +128,7 @@ def main(argv=None):
     out["us_per_instance_inv_factors"] = timeit(jax.jit(V(
         lambda S: P.inverse_factors(S, u))), S)
     out["us_per_instance_schur"] = timeit(jax.jit(V(
-        lambda g, S, Z: P.schur(g, [f[0] for f in P.inverse_factors(S, u)[0]],
-                                [P.cholesky(z, u)[0] for z in Z]))), G, S, Z)
+        lambda g, S, Z: P.schur(g, [f[0] for f in P.inverse_factors(S, u)[0]], Z))), G, S, Z)
     out["us_per_instance_step_length"] = timeit(jax.jit(V(
         lambda S, Z: P.max_step([f[0] for f in P.inverse_factors(S, u)[0]], Z,
                                    tc.step_frac, tc.bisect, u))), S, Z)

@@ -254,13 +254,12 @@ def tracking_pieces(batch, cfg, ctl, carry, k, args) -> dict:
     def f_schur(*a):
         groups, v, S, Z, stc = start(*a)
         fac, _ = ipm._inv_factors(S, tc.unroll)
-        return ipm._schur(groups, [f[0] for f in fac], [cholesky(Zi, tc.unroll)[0] for Zi in Z])
+        return ipm._schur(groups, [f[0] for f in fac], Z)
 
     def f_solve(*a):
         groups, v, S, Z, stc = start(*a)
         fac, _ = ipm._inv_factors(S, tc.unroll)
-        LZ = [cholesky(Zi, tc.unroll)[0] for Zi in Z]
-        solve, ok = ipm._chol_solver(ipm._schur(groups, [f[0] for f in fac], LZ), tc.unroll)
+        solve, ok = ipm._chol_solver(ipm._schur(groups, [f[0] for f in fac], Z), tc.unroll)
         return solve(jnp.ones(v.shape[0])), ok
 
     def f_steps(*a):

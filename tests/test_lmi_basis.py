@@ -10,6 +10,9 @@
   feasibility test is ``numpy.linalg.eigvalsh`` (not pivots).
 * Cholesky's ``ok`` read from ``L``'s diagonal (unrolled) against the AND of the pivot
   tests of the loop version and against numpy's eigenvalues.
+* The Schur complement (``_jax_ipm._schur``: products of ``L⁻¹F_j`` with ``Z``) against
+  the HKM definition ``M_jk = Σ_i tr(F_ij S_i⁻¹ F_ik Z_i)`` in numpy, also where a dual
+  block is singular (a converging dual: its Cholesky fails, ``M`` must not).
 """
 from __future__ import annotations
 
@@ -159,3 +162,39 @@ def test_cholesky_ok_is_the_pivot_test(k):
             assert not unrolled[i]
         else:
             assert unrolled[i] == (np.linalg.eigvalsh(F[i]).min() > 0)
+
+
+def test_schur_complement_is_the_hkm_definition_also_for_a_singular_dual():
+    rng = np.random.default_rng(19)
+    n, N = 5, 11
+    sizes = ((1, 11), (3, 4), (1, 1))
+    sym = lambda M: (M + np.swapaxes(M, -1, -2)) / 2  # noqa: E731
+    Fz = [sym(rng.normal(size=(n, nb, N, k, k))) for nb, k in sizes]
+    S = [(lambda M: M @ np.swapaxes(M, -1, -2) + 0.1 * np.eye(k))(rng.normal(size=(n, nb, k, k)))
+         for nb, k in sizes]
+    Z = [(lambda M: M @ np.swapaxes(M, -1, -2) + 0.1 * np.eye(k))(rng.normal(size=(n, nb, k, k)))
+         for nb, k in sizes]
+    r = rng.normal(size=(11, 3))
+    Z[0][1, 0] = r @ r.T  # rank 3 of 11: positive semidefinite, singular
+    Z[1][2, 1] = 0.0  # a dual block at zero (an inactive LMI at the optimum)
+    want = np.zeros((n, N, N))
+    for i in range(n):
+        for F, Si, Zi in zip(Fz, S, Z):
+            for b in range(F.shape[1]):
+                T = np.linalg.solve(Si[i, b], F[i, b])  # S⁻¹ F_k, (N, k, k)
+                want[i] += np.einsum("jkl,mlp,pk->jm", F[i, b], T, Zi[i, b])  # tr(F_j S⁻¹F_m Z)
+    assert not bool(la.cholesky(jnp.asarray(Z[1][2, 1]))[1])  # a factor of Z fails there
+
+    class _G:  # the one field of a BlockGroup that _schur reads
+        def __init__(self, Fz):
+            self.Fz = Fz
+
+    def schur(Fz, S, Z):
+        Lis = [la.tril_inverse(la.cholesky(Si)[0]) for Si in S]
+        return _jax_ipm._schur([_G(F) for F in Fz], Lis, Z)
+
+    got = np.asarray(jax.vmap(schur)([jnp.asarray(F) for F in Fz], [jnp.asarray(x) for x in S],
+                                     [jnp.asarray(x) for x in Z]))
+    np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-11 * np.abs(want).max())
+    np.testing.assert_array_equal(got, np.swapaxes(got, -1, -2))
+

@@ -16,8 +16,8 @@ Newton equations of ``S Z = σμI, R_p = R_d = 0`` in the HKM form::
 
 with Mehrotra's predictor-corrector: the predictor has ``σ = 0, D = 0``; the corrector
 ``σ = (μ_aff/μ)³`` and ``D = ΔS_aff ΔZ_aff``. Everything is closed form (the LMIs are
-affine in ``v``): per LMI one Cholesky of ``S_i`` and of ``Z_i``, the Schur complement
-``M`` as a Gram matrix of ``L⁻¹F_ijR`` (``S = LLᵀ``, ``Z = RRᵀ``) and an ``N×N``
+affine in ``v``): per LMI one Cholesky of ``S_i = L_iL_iᵀ``, the Schur complement ``M``
+from the products ``L_i⁻¹F_ij`` and ``L_i⁻¹F_ijZ_i`` (:func:`_schur`) and an ``N×N``
 Cholesky, with iterative refinement. Step lengths: the largest ``α ≤ 1`` keeping
 ``S + αΔS`` (``Z + αΔZ``) positive definite, times ``step_frac``, found by log-scale
 bisection between the always-feasible Frobenius bound ``1/‖D‖_F`` and ``1/step_frac``,
@@ -163,23 +163,27 @@ def _inv_factors(S, unroll: bool):
     return out, ok
 
 
-def _schur(groups, LiS, LZ):
-    """``M_jk = Σ_i tr(F_ij S_i⁻¹ F_ik Z_i)`` as a Gram matrix ``M = Σ_i G_i G_iᵀ``.
+def _schur(groups, LiS, Z):
+    """``M_jk = Σ_i tr(F_ij S_i⁻¹ F_ik Z_i)`` as ``Σ_i ⟨U_ij, U_ik Z_i⟩_F``, ``U_ij = L_i⁻¹F_ij``.
 
-    With ``S = LLᵀ`` and ``Z = RRᵀ``: ``tr(F_j S⁻¹ F_k Z) = ⟨L⁻¹F_jR, L⁻¹F_kR⟩_F``, so
-    ``G_ij = vec(L⁻¹ F_ij R)`` (``LiS``: the ``L⁻¹``; ``LZ``: the ``R``). Symmetric
-    positive semidefinite by construction, and every product has the batch axes
-    (instances, LMIs) leading: ``F_ij R`` as one ``(N·k) × k`` product, ``L⁻¹ ·`` and the
-    Gram product as batched matmuls (3·N·k³ flops per block, as the three-product
-    ``S⁻¹F_jZ`` form, but 2.8× faster measured at 750 instances; docs/engine.md).
+    With ``S = LLᵀ``: ``tr(F_j S⁻¹ F_k Z) = tr((L⁻¹F_j)ᵀ L⁻¹F_k Z)`` (``F_j`` symmetric), so
+    ``M = Σ_i U_i W_iᵀ`` with the rows ``U_ij = vec(L⁻¹F_ij)``, ``W_ij = vec(L⁻¹F_ij Z_i)``
+    (``LiS``: the ``L⁻¹``), symmetrised. Every product has the batch axes (instances,
+    LMIs) leading: ``L⁻¹F_j`` and ``· Z`` as batched ``k × k`` products, then one
+    ``N × k² · k² × N`` product per block (3·N·k³ flops per block, as the three-product
+    ``S⁻¹F_jZ`` form, 2.6× faster measured at 750 instances; docs/engine.md). ``Z`` enters
+    as it is, not through a factor: the Gram form ``⟨L⁻¹F_jR, L⁻¹F_kR⟩`` (``Z = RRᵀ``)
+    broke down where a converging dual block is numerically singular and its Cholesky
+    fails (measured: a draw of ``tests/data/rare_tiny.toml`` never certified).
     """
     M = 0.0
-    for g, Li, R in zip(groups, LiS, LZ):
-        H = jnp.einsum("bjlm,bmn->bjln", g.Fz, R)  # F_j R
-        G = jnp.einsum("bkl,bjln->bjkn", Li, H)  # L⁻¹ F_j R
-        G = G.reshape(G.shape[:2] + (-1,))
-        M = M + jnp.sum(jnp.einsum("bjx,bix->bji", G, G), axis=0)
-    return M
+    for g, Li, Zi in zip(groups, LiS, Z):
+        U = jnp.einsum("bkl,bjlm->bjkm", Li, g.Fz)  # L⁻¹ F_j
+        W = jnp.einsum("bjkm,bmn->bjkn", U, Zi)  # L⁻¹ F_j Z
+        U = U.reshape(U.shape[:2] + (-1,))
+        W = W.reshape(W.shape[:2] + (-1,))
+        M = M + jnp.sum(jnp.einsum("bjx,bix->bji", U, W), axis=0)
+    return (M + M.T) / 2.0
 
 
 def _chol_solver(M, unroll: bool, refine: int = 2):
@@ -331,11 +335,8 @@ def step(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int) -> IPMStat
     fac, okS = _inv_factors(st.S, u)
     LiS = [f[0] for f in fac]
     Sinv = [f[1] for f in fac]
-    facZ = [cholesky(Zi, u) for Zi in st.Z]
-    LZ = [R for R, _ in facZ]
-    okZ = jnp.all(jnp.stack([jnp.all(o) for _, o in facZ]))
-    LiZ = [tril_inverse(R, u) for R in LZ]
-    solve, okM = _chol_solver(_schur(groups, LiS, LZ), u)
+    LiZ = [tril_inverse(cholesky(Zi, u)[0], u) for Zi in st.Z]
+    solve, okM = _chol_solver(_schur(groups, LiS, st.Z), u)
     base = -c - _adj(groups, tuple(Si @ R @ Zi for Si, R, Zi in zip(Sinv, Rp, st.Z)))
     adj_Sinv = _adj(groups, Sinv)
 
@@ -371,8 +372,7 @@ def step(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int) -> IPMStat
             jnp.zeros_like(mu), jnp.zeros_like(mu), jnp.zeros_like(mu))
     _, _, dv, dS, dZ, ap, ad, sigma = jax.lax.fori_loop(0, 2, half, init)
 
-    healthy = (okS & okZ & okM & jnp.all(jnp.isfinite(dv)) & jnp.isfinite(ap)
-               & jnp.isfinite(ad))
+    healthy = okS & okM & jnp.all(jnp.isfinite(dv)) & jnp.isfinite(ap) & jnp.isfinite(ad)
     move = ~st.done & ~converged & ~farkas & healthy
     ap = jnp.where(move, ap, 0.0)
     ad = jnp.where(move, ad, 0.0)

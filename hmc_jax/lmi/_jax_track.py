@@ -192,7 +192,7 @@ def _newton(groups, v, S, Z, nu: int, a_index: int, config: TrackConfig):
     LZ = [cholesky(Zi, u) for Zi in Z]
     okZ = jnp.all(jnp.stack([jnp.all(o) for _, o in LZ]))
     LiZ = [tril_inverse(L, u) for L, _ in LZ]
-    solve, okM = ipm._chol_solver(ipm._schur(groups, LiS, [R for R, _ in LZ]), u)
+    solve, okM = ipm._chol_solver(ipm._schur(groups, LiS, Z), u)
     mu_t = config.gap_target * jnp.abs(v[a_index]) / nu
     rhs = (mu_t * ipm._adj(groups, Sinv) - c
            - ipm._adj(groups, tuple(Si @ R @ Zi for Si, R, Zi in zip(Sinv, Rp, Z))))
