@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from hmc_jax.lmi import _jax_basis, _jax_ipm, lmi_blocks
 from hmc_jax.lmi import _jax_linalg as la
-from hmc_jax.lmi._jax_problem import (affine_blocks, affine_blocks_by_evaluation,
+from hmc_jax.lmi._jax_problem import (BlockGroup, affine_blocks, affine_blocks_by_evaluation,
                                       normalise, problem_from_arrays, structure, unpack)
 
 pytestmark = pytest.mark.timeout(300)
@@ -185,13 +185,9 @@ def test_schur_complement_is_the_hkm_definition_also_for_a_singular_dual():
                 want[i] += np.einsum("jkl,mlp,pk->jm", F[i, b], T, Zi[i, b])  # tr(F_j S⁻¹F_m Z)
     assert not bool(la.cholesky(jnp.asarray(Z[1][2, 1]))[1])  # a factor of Z fails there
 
-    class _G:  # the one field of a BlockGroup that _schur reads
-        def __init__(self, Fz):
-            self.Fz = Fz
-
     def schur(Fz, S, Z):
         Lis = [la.tril_inverse(la.cholesky(Si)[0]) for Si in S]
-        return _jax_ipm._schur([_G(F) for F in Fz], Lis, Z)
+        return _jax_ipm._schur([BlockGroup(F0=None, Fz=F) for F in Fz], Lis, Z)  # reads Fz
 
     got = np.asarray(jax.vmap(schur)([jnp.asarray(F) for F in Fz], [jnp.asarray(x) for x in S],
                                      [jnp.asarray(x) for x in Z]))

@@ -201,6 +201,13 @@ def _warm_point(st, prob: JaxProblem, warm: WarmStart, s, w):
     return jnp.where(ok, v, 0.0), ok
 
 
+def _dep_scale(groups, rho):
+    """Per group the congruence scale ``t`` (nb, k) of a state-scale change ``ρ``: ``ρ`` on
+    the rows whose diagonal depends on ``v``, ``1`` on the constant ones."""
+    return [jnp.where(jnp.any(jnp.diagonal(g.Fz, axis1=-2, axis2=-1) != 0.0, axis=1), rho, 1.0)
+            for g in groups]
+
+
 def _rescale_dual(groups, Z, rho):
     """Dual blocks stored at state scale ``s_old`` mapped to ``s_new`` (``ρ = s_old/s_new``).
 
@@ -210,12 +217,8 @@ def _rescale_dual(groups, Z, rho):
     by ``ρ²`` (``_scaling.py``, step 3). ``Z' = ρ² T⁻¹ Z T⁻¹`` then satisfies
     ``𝒜'*(Z') = 𝒜*(Z)`` and ``S'Z' ~ ρ² SZ``: dual feasibility and centrality carry over.
     """
-    out = []
-    for g, Zi in zip(groups, Z):
-        dep = jnp.any(jnp.diagonal(g.Fz, axis1=-2, axis2=-1) != 0.0, axis=1)  # (nb, k)
-        t = jnp.where(dep, rho, 1.0)
-        out.append(rho**2 * Zi / (t[..., :, None] * t[..., None, :]))
-    return tuple(out)
+    return tuple(rho**2 * Zi / (t[..., :, None] * t[..., None, :])
+                 for Zi, t in zip(Z, _dep_scale(groups, rho)))
 
 
 def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig()):

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _jax_ipm as ipm
-from ._jax_api import WarmStart, _normalised_point
+from ._jax_api import WarmStart, _dep_scale, _normalised_point, _rescale_dual
 from ._jax_linalg import cholesky, pd_verdict, spd_solve, tril_inverse
 from ._jax_problem import (JaxProblem, affine_blocks, barrier_parameter, evaluate,
                            structure, unpack, normalise)
@@ -116,22 +116,11 @@ class TrackResult(NamedTuple):
     on_path: Any  # () bool: healthy and both last step lengths ≥ ``min_step``
 
 
-def _dep_scale(groups, rho):
-    """Per group the congruence scale ``t`` (nb, k) of a state-scale change ``ρ``."""
-    out = []
-    for g in groups:
-        dep = jnp.any(jnp.diagonal(g.Fz, axis1=-2, axis2=-1) != 0.0, axis=1)
-        out.append(jnp.where(dep, rho, 1.0))
-    return out
-
-
 def _rescaled(groups, S, Z, rho):
     """``S``, ``Z`` stored at scale ``s_old`` in the coordinates of ``s_new``
     (``ρ = s_old/s_new``): ``S' = T S T``, ``Z' = ρ² T⁻¹ Z T⁻¹`` (module docstring)."""
-    ts = _dep_scale(groups, rho)
-    S = tuple(t[..., :, None] * Si * t[..., None, :] for Si, t in zip(S, ts))
-    Z = tuple(rho**2 * Zi / (t[..., :, None] * t[..., None, :]) for Zi, t in zip(Z, ts))
-    return S, Z
+    S = tuple(t[..., :, None] * Si * t[..., None, :] for Si, t in zip(S, _dep_scale(groups, rho)))
+    return S, _rescale_dual(groups, Z, rho)
 
 
 def _x0(st, problem, X):

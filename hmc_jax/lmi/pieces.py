@@ -19,12 +19,12 @@ from ._jax_ipm import _max_step as max_step  # noqa: F401
 from ._jax_ipm import _schur as schur  # noqa: F401
 from ._jax_ipm import init_state as ipm_init_state  # noqa: F401
 from ._jax_ipm import step as ipm_step  # noqa: F401
-from ._jax_linalg import cholesky, is_pd, min_eig  # noqa: F401
+from ._jax_linalg import is_pd, min_eig  # noqa: F401
 from ._jax_problem import (affine_blocks, barrier_parameter, evaluate,  # noqa: F401
                            normalise, structure)
 from ._jax_track import _newton as track_newton  # noqa: F401
 
 __all__ = ["normalised_point", "rescale_dual", "warm_point", "certificate_jax", "TRACE_COUNT",
-           "inverse_factors", "max_step", "schur", "ipm_init_state", "ipm_step", "is_pd", "cholesky",
+           "inverse_factors", "max_step", "schur", "ipm_init_state", "ipm_step", "is_pd",
            "min_eig", "affine_blocks", "barrier_parameter", "evaluate", "normalise",
            "structure", "track_newton"]
