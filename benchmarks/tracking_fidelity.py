@@ -19,7 +19,7 @@ For each study (its first D draws, its horizon or --steps) and each
 * per-draw metric differences against ``every_step`` (largest absolute), pass/fail
   agreement per requirement and draw, and the paired tests of ``hmc-jax compare``
   (McNemar exact on each requirement, Wilcoxon on each metric);
-* draw-steps per second of both runs (after compilation).
+* draw-steps per second of both runs (one run of the compiled program; compile timed apart).
 """
 from __future__ import annotations
 
@@ -53,15 +53,17 @@ CONVERGED = lmi.JaxConfig(ipm=lmi.IPMConfig(max_iter=60, unroll=True))
 
 
 def _run(st, batch, resolve):
+    """Compile ahead of time (timed apart), then one timed run of the compiled program."""
     cfg = assemble.engine_config(st, resolve=resolve, record=True)
     ctl = assemble.controls(st)
-    out = engine.run_jit(cfg, ctl, batch)
-    jax.block_until_ready(out.metrics)
     t0 = time.perf_counter()
-    out = engine.run_jit(cfg, ctl, batch)
+    program = engine.run_jit.lower(cfg, ctl, batch).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = program(ctl, batch)
     jax.block_until_ready(out.metrics)
     run_s = time.perf_counter() - t0
-    return jax.tree_util.tree_map(np.asarray, out), run_s, cfg, ctl
+    return jax.tree_util.tree_map(np.asarray, out), run_s, compile_s, cfg, ctl
 
 
 def _a_ratio(out, cfg, ctl, batch, every: int):
@@ -128,20 +130,22 @@ def one_study(path, D, steps, iterations, a_every):
     table = dispersions.sample(st, range(D), seed=st.campaign.seed,
                                total=max(D, st.campaign.draws))
     batch = dispersions.engine_draws(st, table, st.campaign.seed)
-    ref, ref_s, _, _ = _run(st, batch, "every_step")
+    ref, ref_s, ref_c, _, _ = _run(st, batch, "every_step")
     rows_e = outcome_rows(ref, st, np.arange(D))
     out = {"study": str(path), "draws": D, "steps": n,
-           "draw_steps_per_s_every_step": D * n / ref_s, "by_iterations": {}}
+           "draw_steps_per_s_every_step": D * n / ref_s,
+           "compile_s_every_step": ref_c, "by_iterations": {}}
     C = len(st.channels)
     for it in iterations:
         sti = dataclasses.replace(st, lmi=dataclasses.replace(st.lmi, iterations_per_step=it))
-        tr, tr_s, cfg, ctl = _run(sti, batch, "tracking")
+        tr, tr_s, tr_c, cfg, ctl = _run(sti, batch, "tracking")
         rows_t = outcome_rows(tr, sti, np.arange(D))
         reqs, mets = _paired_tests(rows_t, rows_e, st)
         dal = float(np.degrees(np.abs(tr.trajectory["angles"]
                                       - ref.trajectory["angles"])).max())
         out["by_iterations"][str(it)] = {
-            "draw_steps_per_s": D * n / tr_s, "speedup_vs_every_step": ref_s / tr_s,
+            "draw_steps_per_s": D * n / tr_s, "compile_s": tr_c,
+            "speedup_vs_every_step": ref_s / tr_s,
             "fallback_share": float(tr.metrics.fallback.sum() / (D * n * C)),
             "resolve_share": float(tr.metrics.resolves.sum() / (D * n * C)),
             "uncertified_applied": int(tr.metrics.uncertified_applied.sum()),
