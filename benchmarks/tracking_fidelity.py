@@ -2,7 +2,7 @@
 
     python benchmarks/tracking_fidelity.py --json OUT.json [--draws 64] [--steps 2000]
         [--iterations 1,2,3,4] [--studies studies/mc/aero_uniform.toml,
-         studies/mc/ablation_ago.toml] [--a-every 10]
+         studies/mc/ablation_ago.toml] [--a-every 10] [--with-cached]
 
 For each study (its first D draws, its horizon or --steps) and each
 ``iterations_per_step``, on the same draws in one process:
@@ -16,10 +16,14 @@ For each study (its first D draws, its horizon or --steps) and each
   iterations); median, p99 and max over those channel-steps;
 * ``a_increase_share``: steps where a channel's applied ``a`` rose from the previous
   step (the stability argument of Theorem 2 uses its decrease; reported, not assumed);
-* per-draw metric differences against ``every_step`` (largest absolute), pass/fail
+* the largest difference along the trajectories (angles, commanded deflections, rates,
+  every step) and per-draw metric differences against ``every_step`` (largest
+  absolute), both over the draws that pass in both runs (a diverging draw differs
+  without bound), pass/fail
   agreement per requirement and draw, and the paired tests of ``hmc-jax compare``
   (McNemar exact on each requirement, Wilcoxon on each metric);
-* draw-steps per second of both runs (one run of the compiled program; compile timed apart).
+* draw-steps per second of both runs (one run of the compiled program; compile timed apart);
+* with ``--with-cached``, the same comparison for ``resolve = "cached"`` on the same draws.
 """
 from __future__ import annotations
 
@@ -102,7 +106,8 @@ def _a_increase_share(out):
     return float(up.sum() / max(1, both.sum()))
 
 
-def _paired_tests(rows_t, rows_e, st):
+def _paired_tests(rows_t, rows_e, st, both=None):
+    """Requirements on every draw; metric differences on the draws ``both`` (default all)."""
     ft, fe = requirement_flags(rows_t, st), requirement_flags(rows_e, st)
     reqs = {}
     for name in ft.columns:
@@ -113,14 +118,51 @@ def _paired_tests(rows_t, rows_e, st):
     mets = {}
     for m in METRICS:
         x, y = rows_t[m].to_numpy(float), rows_e[m].to_numpy(float)
-        ok = np.isfinite(x) & np.isfinite(y)
+        ok = np.isfinite(x) & np.isfinite(y) & (True if both is None else both)
         p = float(stats.wilcoxon(x[ok], y[ok]).pvalue) if np.any(x[ok] != y[ok]) else 1.0
         mets[m] = {"max_abs_diff": float(np.max(np.abs(x[ok] - y[ok]))) if ok.any() else None,
                    "wilcoxon_p": p}
     return reqs, mets
 
 
-def one_study(path, D, steps, iterations, a_every):
+def _against(run, ref, st, D, n):
+    """What a run (``tracking`` or ``cached``) changes against ``every_step``."""
+    out, run_s, compile_s, cfg, ctl = run
+    ref_out, ref_s = ref
+    C = len(st.channels)
+    rows, rows_e = outcome_rows(out, st, np.arange(D)), outcome_rows(ref_out, st, np.arange(D))
+    # A draw that fails in either run (a divergence, most often) has metrics and a
+    # trajectory that differ without bound once it leaves the envelope: the differences
+    # below are over the draws that pass in both; the pass/fail agreement is over all.
+    both = rows["passed"].to_numpy(bool) & rows_e["passed"].to_numpy(bool)
+    reqs, mets = _paired_tests(rows, rows_e, st, both)
+    traj_diff = lambda key: float(np.degrees(np.abs(  # noqa: E731
+        out.trajectory[key] - ref_out.trajectory[key]))[:, both].max()) if both.any() else None
+    return {
+        "draws_passing_in_both": int(both.sum()),
+        "draw_steps_per_s": D * n / run_s, "compile_s": compile_s,
+        "speedup_vs_every_step": ref_s / run_s,
+        "fallback_share": float(out.metrics.fallback.sum() / (D * n * C)),
+        "resolve_share": float(out.metrics.resolves.sum() / (D * n * C)),
+        "uncertified_applied": int(out.metrics.uncertified_applied.sum()),
+        "failed_draws": int((~rows["passed"].astype(bool)).sum()),
+        "a_increase_share": _a_increase_share(out),
+        # along the whole trajectory, every step of every draw passing in both
+        "max_abs_angle_diff_deg": traj_diff("angles"),
+        "max_abs_delta_cmd_diff_deg": traj_diff("delta_cmd"),
+        "max_abs_rate_diff_deg_s": traj_diff("rates"),
+        "same_pass_fail": bool(all(r["agree"] == r["of"] for r in reqs.values())),
+        "requirements": reqs, "metrics": mets,
+    }
+
+
+def _brief(path, label, d):
+    print(json.dumps({"study": path, "run": label,
+                      **{k: v for k, v in d.items() if k not in ("requirements", "metrics")}}),
+          flush=True)
+
+
+def one_study(path, D, steps, iterations, a_every, with_cached=False):
     st = study.load(path)
     if steps:
         dur = steps * st.sim.dt_s
@@ -134,31 +176,22 @@ def one_study(path, D, steps, iterations, a_every):
     rows_e = outcome_rows(ref, st, np.arange(D))
     out = {"study": str(path), "draws": D, "steps": n,
            "draw_steps_per_s_every_step": D * n / ref_s,
-           "compile_s_every_step": ref_c, "by_iterations": {}}
-    C = len(st.channels)
+           "compile_s_every_step": ref_c,
+           "failed_draws_every_step": int((~rows_e["passed"].astype(bool)).sum()),
+           "uncertified_applied_every_step": int(ref.metrics.uncertified_applied.sum()),
+           "by_iterations": {}}
     for it in iterations:
         sti = dataclasses.replace(st, lmi=dataclasses.replace(st.lmi, iterations_per_step=it))
-        tr, tr_s, tr_c, cfg, ctl = _run(sti, batch, "tracking")
-        rows_t = outcome_rows(tr, sti, np.arange(D))
-        reqs, mets = _paired_tests(rows_t, rows_e, st)
-        dal = float(np.degrees(np.abs(tr.trajectory["angles"]
-                                      - ref.trajectory["angles"])).max())
-        out["by_iterations"][str(it)] = {
-            "draw_steps_per_s": D * n / tr_s, "compile_s": tr_c,
-            "speedup_vs_every_step": ref_s / tr_s,
-            "fallback_share": float(tr.metrics.fallback.sum() / (D * n * C)),
-            "resolve_share": float(tr.metrics.resolves.sum() / (D * n * C)),
-            "uncertified_applied": int(tr.metrics.uncertified_applied.sum()),
-            "a_ratio": _a_ratio(tr, cfg, ctl, batch, a_every),
-            "a_increase_share": _a_increase_share(tr),
-            "a_increase_share_every_step": _a_increase_share(ref),
-            "max_abs_angle_diff_deg": dal,
-            "same_pass_fail": bool(all(r["agree"] == r["of"] for r in reqs.values())),
-            "requirements": reqs, "metrics": mets,
-        }
-        print(json.dumps({"study": path, "iterations": it,
-                          **{k: v for k, v in out["by_iterations"][str(it)].items()
-                             if k not in ("requirements", "metrics")}}), flush=True)
+        run = _run(sti, batch, "tracking")
+        d = _against(run, (ref, ref_s), sti, D, n)
+        tr, _, _, cfg, ctl = run
+        d["a_ratio"] = _a_ratio(tr, cfg, ctl, batch, a_every)
+        d["a_increase_share_every_step"] = _a_increase_share(ref)
+        out["by_iterations"][str(it)] = d
+        _brief(path, f"tracking, iterations {it}", d)
+    if with_cached:  # the other fast mode, on the same draws (an older certified gain kept)
+        out["cached"] = _against(_run(st, batch, "cached"), (ref, ref_s), st, D, n)
+        _brief(path, "cached", out["cached"])
     return out
 
 
@@ -171,12 +204,15 @@ def main(argv=None):
     ap.add_argument("--studies", default="studies/mc/aero_uniform.toml,"
                                          "studies/mc/ablation_ago.toml")
     ap.add_argument("--a-every", type=int, default=10)
+    ap.add_argument("--with-cached", action="store_true",
+                    help="also run resolve = 'cached' on the same draws")
     args = ap.parse_args(argv)
     its = [int(v) for v in args.iterations.split(",")]
     res = {"device": str(jax.devices()[0]), "studies": []}
     for p in args.studies.split(","):
         path = p if Path(p).is_absolute() else str(ROOT / p)
-        res["studies"].append(one_study(path, args.draws, args.steps, its, args.a_every))
+        res["studies"].append(one_study(path, args.draws, args.steps, its, args.a_every,
+                                           args.with_cached))
         Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps(res, indent=2))
 
