@@ -378,7 +378,7 @@ def test_dispersed_kye_reaches_the_plant():
 
 def test_aero_uniform_study():
     st = study_mod.load(ROOT / "studies" / "mc" / "aero_uniform.toml")
-    assert st.sim.plant == "nonlinear" and st.lmi.resolve == "cached"
+    assert st.sim.plant == "nonlinear" and st.lmi.resolve == "tracking"
     assert (st.campaign.seed, st.campaign.draws) == (0, 1000)
     assert dispersions.dispersed(st) == AERO_NAMES
     table = dispersions.sample(st, range(200))
