@@ -53,6 +53,12 @@ BAD = [
      ["sim.settle_s = 20.0", "at most 19.99"]),
     ("zero steps", "[sim]\nplant = 'characteristic'\nduration_s = 0.004\n",
      ["sim.duration_s = 0.004", "no control step"]),
+    # found by tests/test_generated_bad_input.py (sim.dt_s scaled): the window's length in
+    # seconds is window × dt_s, so the message names dt_s as well as the other two keys
+    ("identification window longer than the run",
+     "[sim]\nplant = 'characteristic'\nduration_s = 0.14\ndt_s = 0.02\nsettle_s = 0.05\n"
+     "[identifier]\nwindow = 8\n",
+     ["identifier.window = 8", "sim.dt_s = 0.02", "0.16 s", "sim.duration_s = 0.14"]),
     # issue 10: values that loaded but later gave a traceback or a wrong folder
     ("boolean for a number", "[mpc]\ngamma = true\n", ["mpc.gamma = True", "number"]),
     ("boolean for an integer", "[identifier]\nwindow = true\n",

@@ -333,8 +333,10 @@ class Study:
                         f"|{label}.{ch}_deg| < model.{ch}.angle_max_deg = {prior.angle_max_deg!r}")
         if (self.identifier.window >= self.n_steps
                 or self.identifier.window * self.sim.dt_s >= self.sim.duration_s):
+            # three keys decide it: name them all (a changed dt_s is as likely the cause)
             raise StudyError(f"identifier.window = {self.identifier.window!r}: the window "
-                             f"({self.identifier.window * self.sim.dt_s:g} s) must be shorter "
+                             f"(× sim.dt_s = {self.sim.dt_s!r}: "
+                             f"{self.identifier.window * self.sim.dt_s:g} s) must be shorter "
                              f"than sim.duration_s = {self.sim.duration_s!r}")
         check_dispersions(self)
 
