@@ -3,8 +3,10 @@
 The draw's inputs come from the folder's ``study.toml``, its seed and its index (every
 draw derives from those alone, docs/dispersions.md; in a search or subset-simulation
 folder, whose values an algorithm chose, they are the row's stored values); it runs at the batch size and
-position it had in its chunk (``batch_size``, ``batch_index`` columns), so the engine
-runs the same compiled arithmetic on it and its row is reproduced exactly (compared to
+position it had in its chunk (``batch_size``, ``batch_index`` columns), beside the
+draws it ran with (under ``tracking`` and ``cached`` a draw's re-solves are gathered
+with its batch-mates', so they matter to the last bits), so the engine runs the same
+compiled arithmetic on the same batch and its row is reproduced exactly (compared to
 1e-9 below). ``--alone`` runs it as a batch of one instead: faster, agreeing to about
 1e-5 rad (docs/engine.md). Writes ``trajectory.parquet``, ``replay.json`` (the stored
 row, the replayed row and their largest difference; strict JSON, a missing value
@@ -29,6 +31,17 @@ from .statistics import load_campaign
 TOLERANCE = 1e-9
 #: the files of a replay folder (an existing folder holding only these may be replaced)
 REPLAY_FILES = ("trajectory.parquet", "replay.json", "*.png")
+
+
+def _mates(df: pd.DataFrame, draw: int, size: int, index: int) -> list[int] | None:
+    """The draws of ``draw``'s batch, in order: a campaign chunk, a search generation or
+    a subset-simulation batch is a run of consecutive draw indices, each at
+    ``batch_index`` = its position; None where the table does not show one whole."""
+    first = draw - index
+    same = sorted(int(d) for d in df.loc[(df["draw"] - df["batch_index"]) == first, "draw"])
+    if not same or same != list(range(first, first + len(same))) or len(same) > size:
+        return None
+    return same
 
 
 def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
@@ -56,10 +69,12 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
         table = df[["draw"] + names].sort_values("draw", ignore_index=True)
     else:
         table = sample(study, range(n), seed=seed, total=n)
-    size, index = 1, 0
+    size, index, mates = 1, 0, None
     if not alone and "batch_size" in df.columns:
         size, index = int(stored["batch_size"]), int(stored["batch_index"])
-    row, traj = run_draw(study, table, int(draw), seed, batch_size=size, batch_index=index)
+        mates = _mates(df, int(draw), size, index)
+    row, traj = run_draw(study, table, int(draw), seed, batch_size=size, batch_index=index,
+                         mates=mates)
     new = row.iloc[0]
     diffs = {}
     for c in row.columns:

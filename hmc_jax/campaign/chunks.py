@@ -76,20 +76,28 @@ def run_trajectories(study: Study, table: pd.DataFrame, ids: Sequence[int], size
 
 
 def run_draw(study: Study, table: pd.DataFrame, i: int, seed: int, batch_size: int = 1,
-             batch_index: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
+             batch_index: int = 0, mates: Sequence[int] | None = None
+             ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Rerun draw ``i``: ``(its record row, its per-step trajectory)``.
 
-    The draw runs at ``batch_index`` of a batch of ``batch_size`` copies of itself: with
-    the size and position it had in its campaign chunk (the ``batch_size``,
-    ``batch_index`` columns) the engine runs the same compiled arithmetic on it, so
-    the row is reproduced exactly (an ``every_step`` draw's result does not depend on
-    its batch-mates, tests/test_engine.py). ``batch_size=1`` is faster and agrees to
-    about 1e-5 rad (docs/engine.md).
+    With ``mates`` (the draws of its chunk, in order, ``i`` at ``batch_index``) the draw
+    reruns in the batch its row came from, padded as :func:`run_chunk` pads it, so the
+    engine runs the same arithmetic on the same inputs and the row is reproduced
+    exactly. Without, it runs at ``batch_index`` of ``batch_size`` copies of itself:
+    exact where a draw's result does not depend on its batch-mates (``every_step``,
+    tests/test_engine.py), but under ``tracking`` and ``cached`` a pair's re-solves are
+    gathered with its mates' and the position in the gathered slice moves the last bits
+    (measured on aero_uniform under ``tracking``: 4.3e-9 in a final identified
+    parameter). ``batch_size=1`` is faster and agrees to about 1e-5 rad (docs/engine.md).
     """
     setup = engine_setup(study, record=True)
-    batch = draws.engine_draws(study, _rows_of(table, [i] * batch_size), seed)
-    out = _host(engine.run_jit(setup.config, setup.controls, batch))
-    j = batch_index
+    if mates is not None:
+        padded, batch, out = _run_padded(study, table, list(mates), batch_size, seed, setup)
+        j = list(mates).index(i)
+    else:
+        batch = draws.engine_draws(study, _rows_of(table, [i] * batch_size), seed)
+        out = _host(engine.run_jit(setup.config, setup.controls, batch))
+        j = batch_index
     row = records.outcome_rows(_element(out, j), study, np.asarray([i]))
     return row, _trajectory(study, out, batch, j)
 
