@@ -271,7 +271,7 @@ def test_replay_json_is_strict_and_a_lost_value_is_not_reproduced(folders, tmp_p
     reproduced, and replay.json holds null there (the draw's run is stubbed: no compile)."""
     df = pd.read_parquet(folders["ok"] / "draws.parquet")
 
-    def fake_run(study, table, i, seed, batch_size=1, batch_index=0):
+    def fake_run(study, table, i, seed, batch_size=1, batch_index=0, mates=None):
         row = df.loc[df["draw"] == i].reset_index(drop=True).copy()
         row["alpha_err_deg"] = np.nan
         return row, pd.DataFrame({"t_s": [0.0, 0.01], "alpha_deg": [0.0, 0.1]})
