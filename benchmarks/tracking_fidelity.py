@@ -128,9 +128,9 @@ def _paired_tests(rows_t, rows_e, st, both=None):
 def _against(run, ref, st, D, n):
     """What a run (``tracking`` or ``cached``) changes against ``every_step``."""
     out, run_s, compile_s, cfg, ctl = run
-    ref_out, ref_s = ref
+    ref_out, ref_s, rows_e = ref
     C = len(st.channels)
-    rows, rows_e = outcome_rows(out, st, np.arange(D)), outcome_rows(ref_out, st, np.arange(D))
+    rows = outcome_rows(out, st, np.arange(D))
     # A draw that fails in either run (a divergence, most often) has metrics and a
     # trajectory that differ without bound once it leaves the envelope: the differences
     # below are over the draws that pass in both; the pass/fail agreement is over all.
@@ -183,14 +183,14 @@ def one_study(path, D, steps, iterations, a_every, with_cached=False):
     for it in iterations:
         sti = dataclasses.replace(st, lmi=dataclasses.replace(st.lmi, iterations_per_step=it))
         run = _run(sti, batch, "tracking")
-        d = _against(run, (ref, ref_s), sti, D, n)
+        d = _against(run, (ref, ref_s, rows_e), sti, D, n)
         tr, _, _, cfg, ctl = run
         d["a_ratio"] = _a_ratio(tr, cfg, ctl, batch, a_every)
         d["a_increase_share_every_step"] = _a_increase_share(ref)
         out["by_iterations"][str(it)] = d
         _brief(path, f"tracking, iterations {it}", d)
     if with_cached:  # the other fast mode, on the same draws (an older certified gain kept)
-        out["cached"] = _against(_run(st, batch, "cached"), (ref, ref_s), st, D, n)
+        out["cached"] = _against(_run(st, batch, "cached"), (ref, ref_s, rows_e), st, D, n)
         _brief(path, "cached", out["cached"])
     return out
 

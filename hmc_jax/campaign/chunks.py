@@ -91,13 +91,9 @@ def run_draw(study: Study, table: pd.DataFrame, i: int, seed: int, batch_size: i
     parameter). ``batch_size=1`` is faster and agrees to about 1e-5 rad (docs/engine.md).
     """
     setup = engine_setup(study, record=True)
-    if mates is not None:
-        padded, batch, out = _run_padded(study, table, list(mates), batch_size, seed, setup)
-        j = list(mates).index(i)
-    else:
-        batch = draws.engine_draws(study, _rows_of(table, [i] * batch_size), seed)
-        out = _host(engine.run_jit(setup.config, setup.controls, batch))
-        j = batch_index
+    ids = [i] * batch_size if mates is None else list(mates)
+    _, batch, out = _run_padded(study, table, ids, batch_size, seed, setup)
+    j = batch_index if mates is None else ids.index(i)
     row = records.outcome_rows(_element(out, j), study, np.asarray([i]))
     return row, _trajectory(study, out, batch, j)
 
