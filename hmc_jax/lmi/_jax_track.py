@@ -42,15 +42,18 @@ engine then re-solves that channel to convergence (``solve``) and restarts from 
 """
 from __future__ import annotations
 
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _jax_ipm as ipm
+from . import _kernel
 from ._jax_api import WarmStart, _dep_scale, _normalised_point, _rescale_dual
 from ._jax_linalg import cholesky, pd_verdict, spd_solve, tril_inverse
-from ._jax_problem import (JaxProblem, affine_blocks, barrier_parameter, evaluate,
+from ._jax_problem import (BlockGroup, JaxProblem, affine_blocks, barrier_parameter, evaluate,
                            structure, unpack, normalise)
 from ._scaling import X_FLOOR
 
@@ -74,6 +77,12 @@ class TrackConfig(NamedTuple):
             of its last Newton step are both at least this: the step reached (most of)
             its target. A shorter step means the data moved farther than one Newton
             step can follow (the opening transient); the engine then re-solves.
+        kernel: who runs the Newton steps: ``"jax"`` (the pure-JAX step, any backend),
+            ``"ffi"`` (the C++ CPU kernel of ``lmi._kernel``; an error if it cannot be
+            built) or ``"auto"`` (the kernel when the default backend is the CPU and the
+            kernel is available, else JAX). Both compute the same step to rounding; the
+            derivative (``jax.jvp``) is always the JAX step's.
+        threads: the kernel's threads (0: as many as XLA's intra-op pool).
     """
 
     iterations: int = 1
@@ -85,6 +94,8 @@ class TrackConfig(NamedTuple):
     unroll: bool = True
     recentre: int = 4
     min_step: float = 0.5
+    kernel: str = "auto"
+    threads: int = 0
 
 
 class TrackState(NamedTuple):
@@ -164,7 +175,7 @@ def from_warm(problem: JaxProblem, warm: WarmStart,
     ok = warm.valid & jnp.all(jnp.isfinite(v))
     for X in S + Z:
         ok = ok & jnp.all(pd_verdict(jnp.where(jnp.isfinite(X), X, -1.0)))
-    v, S, Z, ok, _ = _iterate(groups, v, S, Z, ok, config.recentre, st.a_index, config)
+    v, S, Z, ok = _iterate(groups, v, S, Z, ok, config.recentre, st.a_index, config)[:4]
     Qn, Yn, an, Xn = unpack(st, v)
     return TrackState(Q=s**2 * Qn, Y=s**2 * Yn, a=w**2 * s**2 * an, X0=_x0(st, problem, Xn),
                       S=S, Z=Z, s=s, valid=ok)
@@ -199,7 +210,112 @@ def _newton(groups, v, S, Z, nu: int, a_index: int, config: TrackConfig):
     return v, S, Z, healthy, jnp.stack([ap, ad])
 
 
+KERNELS = ("auto", "ffi", "jax")
+
+
+def use_kernel(config: TrackConfig) -> bool:
+    """Whether ``config`` runs the Newton steps in the CPU kernel (decided at trace time)."""
+    if config.kernel not in KERNELS:
+        raise ValueError(f"TrackConfig.kernel: got {config.kernel!r}, allowed {KERNELS}")
+    if config.kernel == "jax":
+        return False
+    if config.kernel == "ffi":
+        if not _kernel.available():
+            raise RuntimeError("TrackConfig.kernel = 'ffi' but the CPU kernel is not "
+                               f"available: {_kernel.unavailable_reason()}")
+        return True
+    return jax.default_backend() == "cpu" and _kernel.available()
+
+
 def _iterate(groups, v, S, Z, healthy, count: int, a_index: int, config: TrackConfig):
+    """``count`` Newton steps on the same data, then the check at the final point:
+    ``(v, S, Z, healthy, steps, pivots, gap, rp2)`` with ``pivots`` whether every
+    ``F_i(v) + margin·I`` has positive Cholesky pivots (the certificate's decision),
+    ``gap = Σ tr(S Z)`` and ``rp2 = ‖F(v) − S‖²_F``. The CPU kernel or the JAX loop."""
+    if count > 0 and use_kernel(config):
+        return _iterate_ffi(groups, v, S, Z, healthy, count, a_index, config)
+    return _checked_jax(groups, v, S, Z, healthy, count, a_index, config)
+
+
+def _checked_jax(groups, v, S, Z, healthy, count: int, a_index: int, config: TrackConfig):
+    """:func:`_iterate` in JAX: :func:`_iterate_jax`, then the check."""
+    v, S, Z, healthy, steps = _iterate_jax(groups, v, S, Z, healthy, count, a_index, config)
+    F = evaluate(groups, v)
+    pivots = jnp.asarray(True)
+    for Fi in F:  # F_i(v) + margin·I: the LMI itself, without the solver's margin
+        eye = jnp.eye(Fi.shape[-1], dtype=Fi.dtype)
+        pivots = pivots & jnp.all(pd_verdict(Fi + config.margin * eye))
+    rp2 = sum(jnp.sum((Fi - Si) ** 2) for Fi, Si in zip(F, S))
+    return v, S, Z, healthy, steps, pivots, ipm._tr(S, Z), rp2
+
+
+def _iterate_ffi(groups, v, S, Z, healthy, count: int, a_index: int, config: TrackConfig):
+    """:func:`_iterate_jax` in the CPU kernel (``lmi._kernel``), on flattened blocks."""
+    F0, Fz, sizes = _kernel.flatten_groups(groups)
+    v2, S2, Z2, ok, steps, piv, gap, rp2 = _ffi_wrapped(
+        F0, Fz, v, _kernel.flatten_blocks(S), _kernel.flatten_blocks(Z), healthy,
+                                         _Static(tuple((g.F0.shape, g.Fz.shape) for g in groups),
+                                                 tuple(sizes), count, a_index, config))
+    return (v2, _kernel.unflatten_blocks(S2, S), _kernel.unflatten_blocks(Z2, Z),
+            ok, steps, piv, gap, rp2)
+
+
+class _Static(NamedTuple):
+    """The non-differentiable arguments of the kernel call (hashable)."""
+
+    shapes: Any
+    sizes: tuple
+    count: int
+    a_index: int
+    config: TrackConfig
+
+
+def _jax_on_flat(F0, Fz, v, S, Z, healthy, static):
+    """:func:`_iterate_jax` on the kernel's flat layout (the kernel's JVP reference)."""
+    groups, o = [], 0
+    N = v.shape[-1]
+    for (s0, sz) in static.shapes:
+        n = int(np.prod(s0))
+        nb, k = s0[0], s0[-1]
+        F0g = F0[o:o + n].reshape(s0)
+        Fzg = jnp.moveaxis(Fz[:, o:o + n].reshape((N, nb, k, k)), 0, 1)
+        groups.append(BlockGroup(F0=F0g, Fz=Fzg))
+        o += n
+    like = tuple(jnp.zeros(s0) for s0, _ in static.shapes)
+    v, S, Z, ok, steps, piv, gap, rp2 = _checked_jax(
+        tuple(groups), v, _kernel.unflatten_blocks(S, like), _kernel.unflatten_blocks(Z, like),
+        healthy, static.count, static.a_index, static.config)
+    return v, _kernel.flatten_blocks(S), _kernel.flatten_blocks(Z), ok, steps, piv, gap, rp2
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(6,))
+def _ffi_wrapped(F0, Fz, v, S, Z, healthy, static):
+    if not _kernel.available():  # also registers the target before any lowering
+        raise RuntimeError(f"the CPU kernel is not available: {_kernel.unavailable_reason()}")
+    cfg = static.config
+    f, i = v.dtype, jnp.int32
+    out = (jax.ShapeDtypeStruct(v.shape, f), jax.ShapeDtypeStruct(S.shape, f),
+           jax.ShapeDtypeStruct(Z.shape, f), jax.ShapeDtypeStruct((), i),
+           jax.ShapeDtypeStruct((2,), f), jax.ShapeDtypeStruct((), i),
+           jax.ShapeDtypeStruct((), f), jax.ShapeDtypeStruct((), f))
+    v, S, Z, ok, steps, piv, gap, rp2 = jax.ffi.ffi_call(
+        _kernel.TARGET, out, vmap_method="broadcast_all")(
+        F0, Fz, v, S, Z, healthy.astype(i), sizes=np.asarray(static.sizes, np.int64),
+        count=np.int64(static.count), a_index=np.int64(static.a_index),
+        bisect=np.int64(cfg.bisect), gap_target=np.float64(cfg.gap_target),
+        step_frac=np.float64(cfg.step_frac), margin=np.float64(cfg.margin),
+        threads=np.int64(cfg.threads))
+    return v, S, Z, ok != 0, steps, piv != 0, gap, rp2
+
+
+@_ffi_wrapped.defjvp
+def _ffi_wrapped_jvp(static, primals, tangents):
+    # the derivative is the pure-JAX step's (primal and tangent from the same program,
+    # so they are consistent with each other; the kernel's primal agrees to rounding)
+    return jax.jvp(lambda *p: _jax_on_flat(*p, static), primals, tangents)
+
+
+def _iterate_jax(groups, v, S, Z, healthy, count: int, a_index: int, config: TrackConfig):
     """``count`` Newton steps in a ``lax.fori_loop`` (one copy of the step in the graph)."""
     nu = barrier_parameter(groups)
 
@@ -225,20 +341,13 @@ def step(problem: JaxProblem, state: TrackState, config: TrackConfig = TrackConf
     v = _normalised_point(st, problem, state.Q, state.Y, state.a, state.X0, s, w)
     S, Z = _rescaled(groups, state.S, state.Z, state.s / s)
     healthy = state.valid & jnp.all(jnp.isfinite(v))
-    v, S, Z, healthy, steps = _iterate(groups, v, S, Z, healthy, config.iterations,
-                                       st.a_index, config)
-
-    F = evaluate(groups, v)
-    certified = healthy
-    for Fi in F:  # F_i(v) + margin·I: the LMI itself, without the solver's margin
-        eye = jnp.eye(Fi.shape[-1], dtype=Fi.dtype)
-        certified = certified & jnp.all(pd_verdict(Fi + config.margin * eye))
+    v, S, Z, healthy, steps, pivots, gap, rp2 = _iterate(
+        groups, v, S, Z, healthy, config.iterations, st.a_index, config)
     Qn, Yn, an, Xn = unpack(st, v)
     K, okK = spd_solve(Qn, Yn, config.unroll)
-    certified = certified & okK & jnp.all(jnp.isfinite(K))
-    gap = ipm._tr(S, Z)
+    certified = healthy & pivots & okK & jnp.all(jnp.isfinite(K))
     f0 = jnp.sqrt(sum(jnp.sum(g.F0 ** 2) for g in groups))
-    rel_p = jnp.sqrt(sum(jnp.sum((Fi - Si) ** 2) for Fi, Si in zip(F, S))) / (1.0 + f0)
+    rel_p = jnp.sqrt(rp2) / (1.0 + f0)
     Q, Y, a, X0 = s**2 * Qn, s**2 * Yn, w**2 * s**2 * an, _x0(st, problem, Xn)
     nxt = TrackState(Q=Q, Y=Y, a=a, X0=X0, S=S, Z=Z, s=s, valid=healthy)
     res = TrackResult(K=K, Q=Q, Y=Y, a=a, X0=X0, certified=certified,

@@ -1,0 +1,142 @@
+"""CPU kernels of the LMI iteration through ``jax.ffi`` (C++, built on first use).
+
+Why a kernel: the tracking step is about forty XLA fusions over arrays of a few
+hundred 11×11 (and 5×5, 4×4, 1×1) blocks, each memory-bound at this size
+(docs/engine.md, "Issue 19's targets: where they stand"); one C++ loop over the
+instances keeps each instance's Newton step in L1. The pure-JAX step
+(``_jax_track._newton``) stays the reference the kernel is tested against, the path
+on every other backend (a GPU runs the same program unchanged), and the derivative:
+the kernel's ``jax.jvp`` is the JAX step's (:func:`track_iterate` is a
+``jax.custom_jvp``).
+
+Building. ``track_newton.cc`` includes the XLA FFI headers that jaxlib ships
+(``jax.ffi.include_dir()``) and is compiled with the C++ compiler on ``PATH``
+(``$CXX`` or ``c++``) into a cache folder (``$HMC_JAX_KERNEL_CACHE``, else
+``~/.cache/hmc_jax/kernels``), once per source, jaxlib version, compiler flags and
+CPU model; a finished build is moved into place atomically, so parallel processes
+(pytest-xdist) never load a half-written library. No compiler, or a failed build:
+:func:`available` is False, with the reason in :func:`unavailable_reason`, and the
+engine runs the pure-JAX step (``TrackConfig.kernel = "auto"``) or stops with that
+reason (``"ffi"``).
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from functools import lru_cache
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_SOURCE = Path(__file__).with_name("track_newton.cc")
+TARGET = "hmc_track_newton"
+_FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC", "-w")
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("model name", "flags")):
+                return line
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _cache_dir() -> Path:
+    env = os.environ.get("HMC_JAX_KERNEL_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "hmc_jax" / "kernels"
+
+
+def _library_path() -> Path:
+    import jaxlib
+
+    key = hashlib.sha256()
+    for part in (_SOURCE.read_bytes(), _SOURCE.with_suffix(".h").read_bytes(), jaxlib.__version__.encode(), " ".join(_FLAGS).encode(),
+                 _cpu_model().encode(), platform.machine().encode()):
+        key.update(part)
+        key.update(b"\0")
+    return _cache_dir() / f"track_newton-{key.hexdigest()[:16]}.so"
+
+
+def _build(out: Path) -> None:
+    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+    if not cxx:
+        raise RuntimeError("no C++ compiler on PATH (set CXX)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    try:
+        cmd = [cxx, *_FLAGS, "-I", jax.ffi.include_dir(), str(_SOURCE), "-o", tmp]
+        done = subprocess.run(cmd, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
+        os.replace(tmp, out)  # atomic: another process sees the old or the new file
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+@lru_cache(maxsize=1)
+def _load() -> str | None:
+    """Build (if needed), load and register the kernel; the reason if it cannot be."""
+    if os.environ.get("HMC_JAX_NO_KERNEL"):
+        return "HMC_JAX_NO_KERNEL is set"
+    try:
+        path = _library_path()
+        if not path.exists():
+            _build(path)
+        lib = ctypes.cdll.LoadLibrary(str(path))
+        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.HmcTrackNewton),
+                                    platform="cpu")
+    except Exception as exc:  # any failure means: run the pure-JAX step
+        return f"{type(exc).__name__}: {exc}"
+    return None
+
+
+def available() -> bool:
+    """True when the CPU kernel is built and registered (builds it on first call)."""
+    return _load() is None
+
+
+def unavailable_reason() -> str | None:
+    """Why :func:`available` is False (None when it is True)."""
+    return _load()
+
+
+# ------------------------------------------------------------------------------ layout
+
+
+def flatten_groups(groups):
+    """``(F0 (T,), Fz (N, T), sizes)``: every LMI block flattened and concatenated.
+
+    ``groups``: per-instance ``BlockGroup``s (``F0`` (nb, k, k), ``Fz`` (nb, N, k, k));
+    ``T = Σ k²`` over the blocks of every group, ``sizes`` the blocks' ``k`` in order.
+    """
+    N = groups[0].Fz.shape[1]
+    F0 = jnp.concatenate([g.F0.reshape(-1) for g in groups])
+    Fz = jnp.concatenate([jnp.moveaxis(g.Fz, 1, 0).reshape(N, -1) for g in groups], axis=1)
+    sizes = tuple(int(g.F0.shape[-1]) for g in groups for _ in range(g.F0.shape[0]))
+    return F0, Fz, sizes
+
+
+def flatten_blocks(X):
+    """A tuple over groups of (nb, k, k) → one flat (T,) vector."""
+    return jnp.concatenate([Xi.reshape(-1) for Xi in X])
+
+
+def unflatten_blocks(flat, like):
+    """Inverse of :func:`flatten_blocks` with the group shapes of ``like``."""
+    out, o = [], 0
+    for Xi in like:
+        n = int(np.prod(Xi.shape))
+        out.append(flat[o:o + n].reshape(Xi.shape))
+        o += n
+    return tuple(out)

@@ -1,0 +1,476 @@
+// The tracking step's Newton iterations (hmc_jax/lmi/_jax_track.py, `_iterate`, then
+// the certificate of `step`) for eight instances at once: every scalar of the
+// reference is a vector of eight doubles, one per instance ("SIMD over instances"),
+// so that the small blocks (11, 5, 4, 4, 4, 1 for the paper's channel) cost no
+// vector lanes (docs/engine.md, "The CPU kernel").
+//
+// The arithmetic is the pure-JAX reference's, operation for operation: the same HKM
+// equations, the same right-looking Cholesky with its pivot-replacement rule, the same
+// refined Schur solve, the same bisection of pivot tests for the step lengths; only
+// the summation order of reductions differs, so the two agree to rounding
+// (tests/test_track_kernel.py). A basis matrix F_ij that is zero on a block in all
+// eight instances is skipped, and L⁻¹F_ij is formed from its nonzero entries only.
+//
+// Layout per instance (row-major; every k×k block flattened, the blocks of all LMI
+// groups concatenated, T = Σ k²): F0 (T), Fz (N, T), v (N), S (T), Z (T), ok (int32).
+#pragma once
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+namespace hmc_track {
+
+constexpr int kLanes = 8;
+typedef double V __attribute__((vector_size(8 * kLanes)));
+typedef int64_t VM __attribute__((vector_size(8 * kLanes)));  // lane mask: 0 or −1
+
+constexpr int kMaxK = 16;  // largest LMI block
+constexpr int kMaxN = 32;  // longest decision vector
+
+inline V splat(double x) { return V{} + x; }
+inline bool any(VM m) {  // branch-free reductions (vectorised)
+  int64_t r = 0;
+  for (int u = 0; u < kLanes; ++u) r |= m[u];
+  return r != 0;
+}
+inline bool all(VM m) {
+  int64_t r = -1;
+  for (int u = 0; u < kLanes; ++u) r &= m[u];
+  return r != 0;
+}
+inline VM isnan_(V x) { return x != x; }
+inline V select(VM m, V a, V b) { return m ? a : b; }
+// NaN-propagating min / max, as jnp.minimum / jnp.maximum
+inline V nmin(V a, V b) {
+  return select(isnan_(a) | isnan_(b), splat(NAN), select(a < b, a, b));
+}
+inline V nmax(V a, V b) {
+  return select(isnan_(a) | isnan_(b), splat(NAN), select(a > b, a, b));
+}
+inline V vsqrt(V x) {
+  V r;
+  for (int u = 0; u < kLanes; ++u) r[u] = std::sqrt(x[u]);
+  return r;
+}
+inline V vabs(V x) { return select(x < 0.0, -x, x); }
+inline VM finite(V x) { return (x == x) & (vabs(x) <= splat(1.79769313486231570e308)); }
+
+// Right-looking Cholesky F = L Lᵀ as _jax_linalg._cholesky_unrolled: a pivot that is
+// not > 0 is divided by sqrt(1) (L stays finite); ok = every L_jj > 0. Only the lower
+// triangle of the trailing matrix is updated and read.
+inline VM cholesky(const V* F, V* L, int k) {
+  V A[kMaxK * kMaxK];
+  std::memcpy(A, F, sizeof(V) * k * k);
+  VM ok = VM{} - 1;
+  for (int j = 0; j < k; ++j) {
+    const V piv = A[j * k + j];
+    // the reference divides by the root (a reciprocal would round differently)
+    const V den = vsqrt(select(piv > 0.0, piv, splat(1.0)));
+    for (int i = 0; i < j; ++i) L[i * k + j] = splat(0.0);
+    for (int i = j; i < k; ++i) L[i * k + j] = A[i * k + j] / den;
+    ok &= (L[j * k + j] > 0.0);
+    for (int i = j + 1; i < k; ++i) {
+      const V ci = L[i * k + j];
+      for (int l = j + 1; l <= i; ++l) A[i * k + l] -= ci * L[l * k + j];
+    }
+  }
+  return ok;
+}
+
+// L⁻¹ of lower-triangular L by forward substitution, row by row (_tril_inverse_unrolled).
+inline void tril_inverse(const V* L, V* X, int k) {
+  for (int i = 0; i < k; ++i) {
+    V r[kMaxK];
+    for (int c = 0; c < k; ++c) r[c] = splat(c == i ? 1.0 : 0.0);
+    for (int l = 0; l < i; ++l) {
+      const V Lil = L[i * k + l];
+      for (int c = 0; c <= l; ++c) r[c] -= Lil * X[l * k + c];
+    }
+    const V d = L[i * k + i];
+    for (int c = 0; c < k; ++c) X[i * k + c] = r[c] / d;
+  }
+}
+
+// Lanes where every pivot of symmetric F is > 0 (_is_pd_unrolled: no square roots).
+inline VM is_pd(const V* F, int k) {
+  V A[kMaxK * kMaxK];
+  std::memcpy(A, F, sizeof(V) * k * k);
+  VM ok = VM{} - 1;
+  for (int j = 0; j < k; ++j) {
+    const V piv = A[j * k + j];
+    ok &= (piv > 0.0);
+    if (!any(ok)) return ok;
+    const V p = select(piv > 0.0, piv, splat(1.0));
+    for (int i = j + 1; i < k; ++i) {
+      const V f = A[i * k + j] / p;
+      for (int l = j + 1; l <= i; ++l) A[i * k + l] -= f * A[l * k + j];
+    }
+  }
+  return ok;
+}
+
+// C = A B (k×k).
+inline void matmul(const V* A, const V* B, V* C, int k) {
+  for (int i = 0; i < k; ++i) {
+    V row[kMaxK];
+    for (int c = 0; c < k; ++c) row[c] = splat(0.0);
+    for (int l = 0; l < k; ++l) {
+      const V a = A[i * k + l];
+      for (int c = 0; c < k; ++c) row[c] += a * B[l * k + c];
+    }
+    std::memcpy(C + i * k, row, sizeof(V) * k);
+  }
+}
+
+// C = Aᵀ A for lower-triangular A (S⁻¹ = L⁻ᵀ L⁻¹).
+inline void gram_lower(const V* A, V* C, int k) {
+  for (int i = 0; i < k; ++i)
+    for (int c = i; c < k; ++c) {
+      V s = splat(0.0);
+      for (int l = c; l < k; ++l) s += A[l * k + i] * A[l * k + c];
+      C[i * k + c] = s;
+      C[c * k + i] = s;
+    }
+}
+
+inline void symmetrise(V* X, int k) {
+  for (int i = 0; i < k; ++i)
+    for (int j = i + 1; j < k; ++j) {
+      const V s = (X[i * k + j] + X[j * k + i]) / 2.0;
+      X[i * k + j] = s;
+      X[j * k + i] = s;
+    }
+}
+
+struct Layout {
+  std::vector<int> k, off;  // per block: size, offset in T
+  int T = 0, N = 0, nu = 0;
+};
+
+struct Settings {
+  int count, a_index, bisect;
+  double gap_target, step_frac, margin;
+};
+
+// The step length of _jax_ipm._max_step, per lane: min(1, frac·α*), α* the largest
+// α ≤ 1/frac (bisected in log scale from the Frobenius bound) with X + αΔX ≻ 0 on
+// every block. D: work space (T).
+inline V max_step(const Layout& lay, const V* Li, const V* dX, double frac, int bisect,
+                  V* D) {
+  V nrm2 = splat(0.0);
+  for (size_t b = 0; b < lay.k.size(); ++b) {
+    const int k = lay.k[b], o = lay.off[b];
+    V tmp[kMaxK * kMaxK];
+    matmul(Li + o, dX + o, tmp, k);  // L⁻¹ ΔX
+    for (int i = 0; i < k; ++i)      // (L⁻¹ ΔX) L⁻ᵀ
+      for (int j = 0; j < k; ++j) {
+        V s = splat(0.0);
+        for (int l = 0; l <= j; ++l) s += tmp[i * k + l] * Li[o + j * k + l];
+        D[o + i * k + j] = s;
+      }
+    symmetrise(D + o, k);
+    for (int x = 0; x < k * k; ++x) nrm2 += D[o + x] * D[o + x];
+  }
+  const V nrm = vsqrt(nrm2);
+  const V hi0 = splat(1.0 / frac);
+  V hi = hi0;
+  V lo = nmin(0.999 / nmax(nrm, splat(1e-300)), hi);
+  auto feasible = [&](V alpha) {
+    VM ok = VM{} - 1;
+    for (size_t b = 0; b < lay.k.size() && any(ok); ++b) {
+      const int k = lay.k[b], o = lay.off[b];
+      V A[kMaxK * kMaxK];
+      for (int i = 0; i < k; ++i)
+        for (int j = 0; j < k; ++j)
+          A[i * k + j] = (i == j ? splat(1.0) : splat(0.0)) + alpha * D[o + i * k + j];
+      ok &= is_pd(A, k);
+    }
+    return ok;
+  };
+  const VM ok_hi = feasible(hi);
+  if (!all(ok_hi)) {
+    for (int i = 0; i < bisect; ++i) {
+      const V mid = vsqrt(lo * hi);
+      const VM f = feasible(mid);
+      lo = select(~ok_hi & f, mid, lo);
+      hi = select(~ok_hi & ~f, mid, hi);
+    }
+  }
+  return nmin(splat(1.0), frac * select(ok_hi, hi0, lo));
+}
+
+// A nonzero of the basis: F_j's entry (r, c) of block b (offset t in T), nonzero in
+// some lane; its value per lane is Work::fz[e].
+struct Entry {
+  int j, b, r, c, t;
+};
+
+// Work arrays of one group of lanes.
+struct Work {
+  std::vector<V> F, Rp, LS, LiS, Sinv, LZ, LiZ, U, W, dS, dZ, D, tmp, tmp2, fz;
+  std::vector<Entry> nz;   // the basis' nonzeros, by block then j (block order)
+  std::vector<char> zero;  // (N × blocks): F_j zero on block b in every lane
+  std::vector<int> where;  // T → block
+  explicit Work(const Layout& lay)
+      : F(lay.T), Rp(lay.T), LS(lay.T), LiS(lay.T), Sinv(lay.T), LZ(lay.T), LiZ(lay.T),
+        U(lay.N * kMaxK * kMaxK), W(lay.N * kMaxK * kMaxK), dS(lay.T), dZ(lay.T), D(lay.T),
+        tmp(lay.T), tmp2(lay.T), zero(lay.N * lay.k.size()), where(lay.T) {
+    for (size_t b = 0; b < lay.k.size(); ++b)
+      for (int x = 0; x < lay.k[b] * lay.k[b]; ++x) where[lay.off[b] + x] = static_cast<int>(b);
+  }
+};
+
+// The nonzeros of Fz (N, T) of instances lo..lo+7 (the last repeated past hi), as
+// entries sorted by (block, j) and their lane vectors.
+inline void gather_basis(const Layout& lay, const double* Fz, int64_t lo, int64_t hi, Work& w) {
+  const int N = lay.N, T = lay.T, nb = static_cast<int>(lay.k.size());
+  const int64_t n = static_cast<int64_t>(N) * T;
+  const double* src[kLanes];
+  for (int u = 0; u < kLanes; ++u) src[u] = Fz + std::min(lo + u, hi - 1) * n;
+  w.nz.clear();
+  w.fz.clear();
+  std::fill(w.zero.begin(), w.zero.end(), 1);
+  std::vector<Entry> tmp;
+  std::vector<V> val;
+  for (int j = 0; j < N; ++j)
+    for (int t = 0; t < T; ++t) {
+      V x;
+      for (int u = 0; u < kLanes; ++u) x[u] = src[u][j * T + t];
+      if (!any(x != 0.0)) continue;
+      const int b = w.where[t], k = lay.k[b], rc = t - lay.off[b];
+      tmp.push_back({j, b, rc / k, rc % k, t});
+      val.push_back(x);
+      w.zero[j * nb + b] = 0;
+    }
+  // stable order by block (then j, then position): each block's entries contiguous
+  std::vector<int> idx(tmp.size());
+  for (size_t e = 0; e < idx.size(); ++e) idx[e] = static_cast<int>(e);
+  std::stable_sort(idx.begin(), idx.end(), [&](int a, int c) { return tmp[a].b < tmp[c].b; });
+  for (int e : idx) {
+    w.nz.push_back(tmp[e]);
+    w.fz.push_back(val[e]);
+  }
+}
+
+// F0 + Σ_j v_j F_j on every block.
+inline void evaluate(const Layout& lay, const V* F0, const Work& w, const V* v, V* F) {
+  std::memcpy(F, F0, sizeof(V) * lay.T);
+  for (size_t e = 0; e < w.nz.size(); ++e) F[w.nz[e].t] += v[w.nz[e].j] * w.fz[e];
+}
+
+// One HKM Newton step towards S Z = μ_t I (_jax_track._newton). Returns the healthy lanes.
+inline VM newton(const Layout& lay, const Settings& cfg, const V* F0, V* v, V* S, V* Z,
+                 V* steps, Work& w) {
+  const int N = lay.N, T = lay.T, nb = static_cast<int>(lay.k.size());
+  evaluate(lay, F0, w, v, w.F.data());
+  for (int t = 0; t < T; ++t) w.Rp[t] = w.F[t] - S[t];  // R_p = F(v) − S
+  VM okS = VM{} - 1, okZ = VM{} - 1;
+  for (int b = 0; b < nb; ++b) {
+    const int k = lay.k[b], o = lay.off[b];
+    okS &= cholesky(S + o, w.LS.data() + o, k);
+    tril_inverse(w.LS.data() + o, w.LiS.data() + o, k);
+    gram_lower(w.LiS.data() + o, w.Sinv.data() + o, k);  // S⁻¹ = L⁻ᵀL⁻¹
+    okZ &= cholesky(Z + o, w.LZ.data() + o, k);
+    tril_inverse(w.LZ.data() + o, w.LiZ.data() + o, k);
+  }
+  // Schur complement M_jl = Σ_b ⟨L⁻¹F_j, L⁻¹F_l Z⟩ (_jax_ipm._schur), upper triangle
+  // (M is symmetric; the reference symmetrises the full product: equal to rounding)
+  V M[kMaxN * kMaxN];
+  for (int x = 0; x < N * N; ++x) M[x] = splat(0.0);
+  size_t e = 0;
+  for (int b = 0; b < nb; ++b) {
+    const int k = lay.k[b], o = lay.off[b], kk = k * k;
+    const V* Li = w.LiS.data() + o;
+    for (int j = 0; j < N; ++j)
+      if (!w.zero[j * nb + b])
+        for (int x = 0; x < kk; ++x) w.U[j * kk + x] = splat(0.0);
+    for (; e < w.nz.size() && w.nz[e].b == b; ++e) {  // U_j = L⁻¹ F_j (L⁻¹ lower)
+      const Entry& q = w.nz[e];
+      V* Uj = w.U.data() + q.j * kk;
+      const V f = w.fz[e];
+      for (int a = q.r; a < k; ++a) Uj[a * k + q.c] += Li[a * k + q.r] * f;
+    }
+    for (int j = 0; j < N; ++j)
+      if (!w.zero[j * nb + b]) matmul(w.U.data() + j * kk, Z + o, w.W.data() + j * kk, k);
+    for (int j = 0; j < N; ++j) {
+      if (w.zero[j * nb + b]) continue;
+      const V* Uj = w.U.data() + j * kk;
+      for (int l = j; l < N; ++l) {
+        if (w.zero[l * nb + b]) continue;
+        const V* Wl = w.W.data() + l * kk;
+        V s = splat(0.0);
+        for (int x = 0; x < kk; ++x) s += Uj[x] * Wl[x];
+        M[j * N + l] += s;
+      }
+    }
+  }
+  for (int j = 0; j < N; ++j)
+    for (int l = j + 1; l < N; ++l) M[l * N + j] = M[j * N + l];
+  // its factorisation with diagonal scaling, a ridge where a pivot fails (_chol_solver)
+  V d[kMaxN], Ms[kMaxN * kMaxN], LM[kMaxN * kMaxN], LiM[kMaxN * kMaxN];
+  for (int j = 0; j < N; ++j) d[j] = 1.0 / vsqrt(nmax(M[j * N + j], splat(1e-300)));
+  for (int j = 0; j < N; ++j)
+    for (int l = 0; l < N; ++l) Ms[j * N + l] = M[j * N + l] * d[j] * d[l];
+  VM okM = cholesky(Ms, LM, N);
+  if (!all(okM)) {
+    V Mr[kMaxN * kMaxN], L2[kMaxN * kMaxN];
+    std::memcpy(Mr, Ms, sizeof(V) * N * N);
+    for (int j = 0; j < N; ++j) Mr[j * N + j] += 1e-12;
+    const VM ok2 = cholesky(Mr, L2, N);
+    for (int x = 0; x < N * N; ++x) LM[x] = select(okM, LM[x], L2[x]);
+    okM |= ok2;
+  }
+  tril_inverse(LM, LiM, N);
+  auto solve0 = [&](const V* r, V* x) {
+    V dr[kMaxN], y[kMaxN];
+    for (int i = 0; i < N; ++i) dr[i] = d[i] * r[i];
+    for (int i = 0; i < N; ++i) {
+      V s = splat(0.0);
+      for (int l = 0; l <= i; ++l) s += LiM[i * N + l] * dr[l];
+      y[i] = s;
+    }
+    for (int i = 0; i < N; ++i) {
+      V s = splat(0.0);
+      for (int l = i; l < N; ++l) s += LiM[l * N + i] * y[l];
+      x[i] = d[i] * s;
+    }
+  };
+  // right-hand side μ_t 𝒜*(S⁻¹) − c − 𝒜*(S⁻¹ R_p Z)
+  const V mu_t = cfg.gap_target * vabs(v[cfg.a_index]) / static_cast<double>(lay.nu);
+  for (int b = 0; b < nb; ++b) {
+    const int k = lay.k[b], o = lay.off[b];
+    matmul(w.Sinv.data() + o, w.Rp.data() + o, w.tmp.data() + o, k);
+    matmul(w.tmp.data() + o, Z + o, w.tmp2.data() + o, k);  // S⁻¹ R_p Z
+    for (int x = 0; x < k * k; ++x) w.tmp2[o + x] = mu_t * w.Sinv[o + x] - w.tmp2[o + x];
+  }
+  V rhs[kMaxN];
+  for (int j = 0; j < N; ++j) rhs[j] = splat(0.0);
+  for (size_t q = 0; q < w.nz.size(); ++q) rhs[w.nz[q].j] += w.fz[q] * w.tmp2[w.nz[q].t];
+  rhs[cfg.a_index] -= 1.0;
+  V dv[kMaxN], res[kMaxN], corr[kMaxN];
+  solve0(rhs, dv);
+  for (int it = 0; it < 2; ++it) {  // iterative refinement with M itself
+    for (int j = 0; j < N; ++j) {
+      V s = splat(0.0);
+      for (int l = 0; l < N; ++l) s += M[j * N + l] * dv[l];
+      res[j] = rhs[j] - s;
+    }
+    solve0(res, corr);
+    for (int j = 0; j < N; ++j) dv[j] += corr[j];
+  }
+  // ΔS = 𝒜(Δv) + R_p, ΔZ = sym(μ_t S⁻¹ − Z − S⁻¹ ΔS Z)
+  std::memcpy(w.dS.data(), w.Rp.data(), sizeof(V) * T);
+  for (size_t q = 0; q < w.nz.size(); ++q) w.dS[w.nz[q].t] += dv[w.nz[q].j] * w.fz[q];
+  for (int b = 0; b < nb; ++b) {
+    const int k = lay.k[b], o = lay.off[b];
+    matmul(w.Sinv.data() + o, w.dS.data() + o, w.tmp.data() + o, k);
+    matmul(w.tmp.data() + o, Z + o, w.tmp2.data() + o, k);
+    for (int x = 0; x < k * k; ++x)
+      w.dZ[o + x] = mu_t * w.Sinv[o + x] - Z[o + x] - w.tmp2[o + x];
+    symmetrise(w.dZ.data() + o, k);
+  }
+  V ap = max_step(lay, w.LiS.data(), w.dS.data(), cfg.step_frac, cfg.bisect, w.D.data());
+  V ad = max_step(lay, w.LiZ.data(), w.dZ.data(), cfg.step_frac, cfg.bisect, w.D.data());
+  VM fin = finite(ap) & finite(ad);
+  for (int j = 0; j < N; ++j) fin &= finite(dv[j]);
+  const VM healthy = okS & okZ & okM & fin;
+  ap = select(healthy, ap, splat(0.0));
+  ad = select(healthy, ad, splat(0.0));
+  for (int j = 0; j < N; ++j) v[j] += ap * dv[j];
+  for (int t = 0; t < T; ++t) S[t] += ap * w.dS[t];
+  for (int t = 0; t < T; ++t) Z[t] += ad * w.dZ[t];
+  for (int b = 0; b < nb; ++b) symmetrise(Z + lay.off[b], lay.k[b]);
+  steps[0] = ap;
+  steps[1] = ad;
+  return healthy;
+}
+
+// After the iterations, at the final point: whether F_i(v) + margin·I ≻ 0 on every
+// block (Cholesky pivots: the certificate's decision), Σ tr(S Z), ‖F(v) − S‖²_F.
+inline void check(const Layout& lay, const Settings& cfg, const V* F0, const V* v,
+                  const V* S, const V* Z, VM* pivots, V* gap, V* rp2, Work& w) {
+  evaluate(lay, F0, w, v, w.F.data());
+  VM ok = VM{} - 1;
+  V g = splat(0.0), r = splat(0.0);
+  for (size_t b = 0; b < lay.k.size(); ++b) {
+    const int k = lay.k[b], o = lay.off[b];
+    V A[kMaxK * kMaxK];
+    for (int i = 0; i < k; ++i)
+      for (int j = 0; j < k; ++j)
+        A[i * k + j] = w.F[o + i * k + j] + (i == j ? splat(cfg.margin) : splat(0.0));
+    ok &= is_pd(A, k);
+    for (int i = 0; i < k; ++i)
+      for (int j = 0; j < k; ++j) g += S[o + i * k + j] * Z[o + j * k + i];
+  }
+  for (int t = 0; t < lay.T; ++t) {
+    const V e = w.F[t] - S[t];
+    r += e * e;
+  }
+  *pivots = ok;
+  *gap = g;
+  *rp2 = r;
+}
+
+// Transpose n consecutive values of each of the instances lo..lo+7 (the last one
+// repeated past hi) into lane vectors, and back.
+inline void gather(const double* in, int64_t lo, int64_t hi, int n, V* out) {
+  const double* src[kLanes];
+  for (int u = 0; u < kLanes; ++u) src[u] = in + std::min(lo + u, hi - 1) * static_cast<int64_t>(n);
+  for (int t = 0; t < n; ++t) {
+    V x;
+    for (int u = 0; u < kLanes; ++u) x[u] = src[u][t];
+    out[t] = x;
+  }
+}
+inline void scatter(const V* in, int64_t lo, int64_t hi, int n, double* out) {
+  for (int u = 0; u < kLanes && lo + u < hi; ++u) {
+    double* dst = out + (lo + u) * static_cast<int64_t>(n);
+    for (int t = 0; t < n; ++t) dst[t] = in[t][u];
+  }
+}
+
+struct Outputs {
+  double *v, *S, *Z, *steps, *gap, *rp2;
+  int32_t *ok, *pivots;
+};
+
+// Instances [lo, hi): `count` Newton steps each, then the check at the final point.
+inline void run_range(const Layout& lay, const Settings& cfg, int64_t lo, int64_t hi,
+                      const double* F0, const double* Fz, const double* v_in,
+                      const double* S_in, const double* Z_in, const int32_t* ok_in,
+                      const Outputs& out) {
+  Work w(lay);
+  const int N = lay.N, T = lay.T;
+  std::vector<V> f0(T), v(N), S(T), Z(T);
+  for (int64_t i0 = lo; i0 < hi; i0 += kLanes) {
+    gather(F0, i0, hi, T, f0.data());
+    gather_basis(lay, Fz, i0, hi, w);
+    gather(v_in, i0, hi, N, v.data());
+    gather(S_in, i0, hi, T, S.data());
+    gather(Z_in, i0, hi, T, Z.data());
+    VM healthy;
+    for (int u = 0; u < kLanes; ++u) healthy[u] = ok_in[std::min(i0 + u, hi - 1)] ? -1 : 0;
+    V st[2] = {splat(0.0), splat(0.0)};
+    for (int c = 0; c < cfg.count; ++c)
+      healthy &= newton(lay, cfg, f0.data(), v.data(), S.data(), Z.data(), st, w);
+    VM piv;
+    V gap, rp2;
+    check(lay, cfg, f0.data(), v.data(), S.data(), Z.data(), &piv, &gap, &rp2, w);
+    scatter(v.data(), i0, hi, N, out.v);
+    scatter(S.data(), i0, hi, T, out.S);
+    scatter(Z.data(), i0, hi, T, out.Z);
+    for (int u = 0; u < kLanes && i0 + u < hi; ++u) {
+      const int64_t i = i0 + u;
+      out.ok[i] = healthy[u] ? 1 : 0;
+      out.pivots[i] = piv[u] ? 1 : 0;
+      out.steps[2 * i] = st[0][u];
+      out.steps[2 * i + 1] = st[1][u];
+      out.gap[i] = gap[u];
+      out.rp2[i] = rp2[u];
+    }
+  }
+}
+
+}  // namespace hmc_track
