@@ -1,8 +1,8 @@
 """Throughput of the batched engine against the reference path, on the same draws.
 
     python benchmarks/throughput.py --json OUT.json [--study STUDY] [--steps 1000]
-        [--draws 64] [--ref-draws 2] [--modes every_step,cached,tracking]
-        [--memory-draws 4096 --memory-steps 2000]
+        [--draws 64] [--ref-draws 2] [--modes every_step,cached,tracking[,tracking_jax]]
+        [--memory-draws 4096 --memory-steps 2000]   (--memory-draws 0: no memory analysis)
 
 (a) reference: hmc_jax.loops.reference (Python loop, cvxpy + Clarabel) on draws 0..R-1,
 after an untimed warm-up run (``reference_warmup_s``);
@@ -59,14 +59,26 @@ METRICS = ["alpha_err_deg", "phi_err_deg", "beta_max_deg", "max_abs_de_deg",
            "max_abs_wz_deg_s"]
 
 
+def lmi_track_config():
+    """The tracking settings the engine uses (for the record of which step ran)."""
+    from hmc_jax.lmi import TrackConfig
+    return TrackConfig()
+
+
 def _short(st, steps):
     dur = steps * st.sim.dt_s
     return dataclasses.replace(st, sim=dataclasses.replace(
         st.sim, duration_s=dur, settle_s=min(st.sim.settle_s, dur / 2)))
 
 
-def _engine(st, batch, resolve):
+def _engine(st, batch, mode):
+    """``mode``: a ``resolve``, or ``tracking_jax`` (tracking with the pure-JAX step
+    instead of the CPU kernel, ``TrackConfig.kernel = "jax"``: the before of issue 19's
+    kernel, on the same draws in the same process)."""
+    resolve = mode.removesuffix("_jax")
     cfg = assemble.engine_config(st, resolve=resolve, theta_tol=st.lmi.theta_tol)
+    if mode.endswith("_jax"):
+        cfg = cfg._replace(track=cfg.track._replace(kernel="jax"))
     ctl = assemble.controls(st)
     t0 = time.perf_counter()
     jax.block_until_ready(engine.run_jit(cfg, ctl, batch).metrics)
@@ -140,6 +152,13 @@ def main(argv=None):
     ap.add_argument("--memory-draws", type=int, default=4096)
     ap.add_argument("--memory-steps", type=int, default=2000)
     args = ap.parse_args(argv)
+    modes = args.modes.split(",")
+    allowed = ("every_step", "cached", "tracking", "tracking_jax")
+    bad = [m for m in modes if m not in allowed]
+    if bad:
+        ap.error(f"--modes: got {bad}, allowed {', '.join(allowed)}")
+    if args.memory_draws < 0 or args.memory_steps < 1:
+        ap.error("--memory-draws must be >= 0 (0: no memory analysis), --memory-steps >= 1")
 
     st = _short(study.load(args.study), args.steps)
     seed = st.campaign.seed
@@ -175,7 +194,8 @@ def main(argv=None):
            "draw_steps_per_s_bare_cvxpy": rate_bare, "bare_cvxpy_solves": n_bare,
            "bare_cvxpy_ms_per_solve": 1e3 * t_bare / n_bare,
            "ratio_reference_bare": rate_ref / rate_bare}
-    modes = args.modes.split(",")
+    from hmc_jax.lmi import _jax_track
+    res["tracking_kernel"] = _jax_track.use_kernel(lmi_track_config())
     for resolve in modes:
         out, compile_s, run_s = _engine(st, batch, resolve)
         rows = outcome_rows(out, st, np.arange(D))
@@ -198,14 +218,18 @@ def main(argv=None):
     res["compile_s"] = max(res[f"compile_s_{m}"] for m in modes)
 
     # Memory of the full-size program (summary rows only), from XLA's analysis.
+    Path(args.json).write_text(json.dumps(res, indent=2) + "\n")  # kept if this fails
     stm = _short(study.load(args.study), args.memory_steps)
     cfg = assemble.engine_config(stm, resolve=stm.lmi.resolve, theta_tol=stm.lmi.theta_tol)
     big = jax.tree_util.tree_map(lambda v: np.broadcast_to(v[:1], (args.memory_draws,) + v.shape[1:]),
                                  batch)
     t0 = time.perf_counter()
-    comp = jax.jit(engine.run, static_argnums=0).lower(cfg, assemble.controls(stm), big).compile()
-    res["memory_compile_s"] = time.perf_counter() - t0
-    ma = comp.memory_analysis()
+    ma = None
+    if args.memory_draws:
+        comp = jax.jit(engine.run, static_argnums=0).lower(cfg, assemble.controls(stm),
+                                                           big).compile()
+        res["memory_compile_s"] = time.perf_counter() - t0
+        ma = comp.memory_analysis()
     if ma is not None:
         total = (ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes)
         res["memory_program_mb"] = {"draws": args.memory_draws, "steps": args.memory_steps,

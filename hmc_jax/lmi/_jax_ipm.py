@@ -41,10 +41,14 @@ central path, well inside the feasible set, rather than the final nearly-boundar
 """
 from __future__ import annotations
 
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from . import _kernel
 
 from ._jax_linalg import cholesky, is_pd, min_eig, pd_verdict, tril_inverse
 
@@ -85,6 +89,12 @@ class IPMConfig(NamedTuple):
             small warm budget ``max_iter`` still lets the first solve converge. Under
             ``vmap`` each element stops on its own budget and convergence; the batch
             runs while any element does.
+        kernel: who runs the iteration loop of ``loop="while"``: ``"jax"`` (this
+            module, any backend), ``"ffi"`` (the C++ CPU kernel of ``lmi._kernel``, the
+            same iteration to rounding; an error if it cannot be built) or ``"auto"``
+            (the kernel when the default backend is the CPU and it is available). The
+            derivative (``jax.jvp``) is always this module's.
+        threads: the kernel's threads (0: as many as XLA's intra-op pool).
     """
 
     max_iter: int = 30
@@ -103,6 +113,8 @@ class IPMConfig(NamedTuple):
     loop: str = "while"
     unroll: bool = False
     cold_iter: int = 0
+    kernel: str = "auto"
+    threads: int = 0
 
 
 class IPMState(NamedTuple):
@@ -393,7 +405,107 @@ def step(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int) -> IPMStat
 
 
 def run(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int) -> IPMState:
-    """The iteration loop: a bounded ``lax.while_loop`` or a ``lax.fori_loop``."""
+    """The iteration loop: a bounded ``lax.while_loop`` or a ``lax.fori_loop``; with
+    ``loop="while"`` in the CPU kernel where ``cfg.kernel`` says so."""
+    if cfg.loop == "while" and _kernel.use(cfg.kernel, "IPMConfig.kernel"):
+        return _run_ffi(groups, st, cfg, a_index)
+    return _run_jax(groups, st, cfg, nu, a_index)
+
+
+class _Static(NamedTuple):
+    """The non-differentiable arguments of the kernel call (hashable)."""
+
+    shapes: Any  # per group (F0.shape, Fz.shape)
+    sizes: tuple
+    a_index: int
+    cfg: IPMConfig
+
+
+def _groups_of(F0, Fz, shapes):
+    """The kernel's flat layout → ``BlockGroup``s (the reference's layout)."""
+    from ._jax_problem import BlockGroup
+    groups, o = [], 0
+    N = Fz.shape[0]
+    for s0, _ in shapes:
+        n = int(np.prod(s0))
+        nb, k = s0[0], s0[-1]
+        groups.append(BlockGroup(F0=F0[o:o + n].reshape(s0),
+                                 Fz=jnp.moveaxis(Fz[:, o:o + n].reshape((N, nb, k, k)), 0, 1)))
+        o += n
+    return tuple(groups)
+
+
+def _flat_state(st: IPMState):
+    f = _kernel.flatten_blocks
+    return (st.v, f(st.S), f(st.Z), st.info, st.snap_v, f(st.snap_Z), st.done,
+            st.converged, st.infeasible, st.warm, st.it, st.snap_ok)
+
+
+def _state_of(flat, like: IPMState) -> IPMState:
+    u = lambda x: _kernel.unflatten_blocks(x, like.S)  # noqa: E731
+    v, S, Z, info, snap_v, snap_Z, done, conv, inf, warm, it, snap_ok = flat
+    return IPMState(v=v, S=u(S), Z=u(Z), done=done, converged=conv, infeasible=inf,
+                    warm=warm, it=it, info=info, snap_v=snap_v, snap_Z=u(snap_Z),
+                    snap_ok=snap_ok)
+
+
+def _run_ffi(groups, st: IPMState, cfg: IPMConfig, a_index: int) -> IPMState:
+    """:func:`_run_jax` (``loop="while"``) in the CPU kernel, on flattened blocks."""
+    F0, Fz, sizes = _kernel.flatten_groups(groups)
+    static = _Static(tuple((g.F0.shape, g.Fz.shape) for g in groups), tuple(sizes),
+                     a_index, cfg)
+    flat = _flat_state(st)
+    floats, flags = flat[:6], tuple(jnp.asarray(x) for x in flat[6:])
+    out = _ffi_run(F0, Fz, floats, flags, static)
+    return _state_of(out, st)
+
+
+def _jax_on_flat(F0, Fz, floats, flags, static):
+    """:func:`_run_jax` on the kernel's layout (the kernel's JVP reference)."""
+    groups = _groups_of(F0, Fz, static.shapes)
+    like = IPMState(v=floats[0], S=tuple(jnp.zeros(s0) for s0, _ in static.shapes), Z=None,
+                    done=None, converged=None, infeasible=None, warm=None, it=None, info=None,
+                    snap_v=None, snap_Z=None, snap_ok=None)
+    st = _state_of(floats + flags, like)
+    nu = barrier_parameter_of(groups)
+    return _flat_state(_run_jax(groups, st, static.cfg, nu, static.a_index))
+
+
+def barrier_parameter_of(groups) -> int:
+    return int(sum(g.F0.shape[0] * g.F0.shape[1] for g in groups))
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _ffi_run(F0, Fz, floats, flags, static):
+    _kernel.require()  # builds and registers the target before any lowering
+    cfg = static.cfg
+    i32 = jnp.int32
+    out = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in floats) + tuple(
+        jax.ShapeDtypeStruct(x.shape, i32) for x in flags)
+    budget = cfg.cold_iter if cfg.cold_iter > 0 else cfg.max_iter
+    res = jax.ffi.ffi_call(_kernel.IPM_TARGET, out, vmap_method="broadcast_all")(
+        F0, Fz, *floats, *(x.astype(i32) for x in flags),
+        sizes=np.asarray(static.sizes, np.int64), max_iter=np.int64(cfg.max_iter),
+        budget=np.int64(budget), a_index=np.int64(static.a_index),
+        bisect=np.int64(cfg.bisect), bisect_pred=np.int64(cfg.bisect_pred),
+        gap_tol=np.float64(cfg.gap_tol), feas_tol=np.float64(cfg.feas_tol),
+        dual_tol=np.float64(cfg.dual_tol), inf_tol=np.float64(cfg.inf_tol),
+        step_frac=np.float64(cfg.step_frac), warm_gap=np.float64(cfg.warm_gap),
+        threads=np.int64(cfg.threads))
+    res_f, res_i = res[:6], res[6:]
+    return res_f + tuple(r.astype(x.dtype) if x.dtype != jnp.bool_ else r != 0
+                         for r, x in zip(res_i, flags))
+
+
+@_ffi_run.defjvp
+def _ffi_run_jvp(static, primals, tangents):
+    # the derivative is the JAX loop's (forward mode through lax.while_loop), with its
+    # own primal so that the pair is consistent; the kernel's agrees to rounding
+    return jax.jvp(lambda *p: _jax_on_flat(*p, static), primals, tangents)
+
+
+def _run_jax(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int) -> IPMState:
+    """The iteration loop in JAX: a bounded ``lax.while_loop`` or a ``lax.fori_loop``."""
     body = lambda s: step(groups, s, cfg, nu, a_index)  # noqa: E731
     if cfg.loop == "fori":
         return jax.lax.fori_loop(0, cfg.max_iter, lambda _, s: body(s), st)

@@ -210,21 +210,9 @@ def _newton(groups, v, S, Z, nu: int, a_index: int, config: TrackConfig):
     return v, S, Z, healthy, jnp.stack([ap, ad])
 
 
-KERNELS = ("auto", "ffi", "jax")
-
-
 def use_kernel(config: TrackConfig) -> bool:
     """Whether ``config`` runs the Newton steps in the CPU kernel (decided at trace time)."""
-    if config.kernel not in KERNELS:
-        raise ValueError(f"TrackConfig.kernel: got {config.kernel!r}, allowed {KERNELS}")
-    if config.kernel == "jax":
-        return False
-    if config.kernel == "ffi":
-        if not _kernel.available():
-            raise RuntimeError("TrackConfig.kernel = 'ffi' but the CPU kernel is not "
-                               f"available: {_kernel.unavailable_reason()}")
-        return True
-    return jax.default_backend() == "cpu" and _kernel.available()
+    return _kernel.use(config.kernel, "TrackConfig.kernel")
 
 
 def _iterate(groups, v, S, Z, healthy, count: int, a_index: int, config: TrackConfig):
@@ -290,8 +278,7 @@ def _jax_on_flat(F0, Fz, v, S, Z, healthy, static):
 
 @partial(jax.custom_jvp, nondiff_argnums=(6,))
 def _ffi_wrapped(F0, Fz, v, S, Z, healthy, static):
-    if not _kernel.available():  # also registers the target before any lowering
-        raise RuntimeError(f"the CPU kernel is not available: {_kernel.unavailable_reason()}")
+    _kernel.require()  # builds and registers the target before any lowering
     cfg = static.config
     f, i = v.dtype, jnp.int32
     out = (jax.ShapeDtypeStruct(v.shape, f), jax.ShapeDtypeStruct(S.shape, f),

@@ -1,4 +1,5 @@
-"""CPU kernels of the LMI iteration through ``jax.ffi`` (C++, built on first use).
+"""CPU kernels of the LMI iteration through ``jax.ffi`` (C++, built on first use):
+the tracking step's Newton iterations and the solve's predictor-corrector loop.
 
 Why a kernel: the tracking step is about forty XLA fusions over arrays of a few
 hundred 11×11 (and 5×5, 4×4, 1×1) blocks, each memory-bound at this size
@@ -16,8 +17,8 @@ Building. ``track_newton.cc`` includes the XLA FFI headers that jaxlib ships
 CPU model; a finished build is moved into place atomically, so parallel processes
 (pytest-xdist) never load a half-written library. No compiler, or a failed build:
 :func:`available` is False, with the reason in :func:`unavailable_reason`, and the
-engine runs the pure-JAX step (``TrackConfig.kernel = "auto"``) or stops with that
-reason (``"ffi"``).
+engine runs the pure-JAX step (``TrackConfig.kernel`` / ``IPMConfig.kernel`` =
+``"auto"``) or stops with that reason (``"ffi"``).
 """
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ import numpy as np
 
 _SOURCE = Path(__file__).with_name("track_newton.cc")
 TARGET = "hmc_track_newton"
+IPM_TARGET = "hmc_ipm_run"
 _FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC", "-w")
 
 
@@ -96,6 +98,8 @@ def _load() -> str | None:
         lib = ctypes.cdll.LoadLibrary(str(path))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.HmcTrackNewton),
                                     platform="cpu")
+        jax.ffi.register_ffi_target(IPM_TARGET, jax.ffi.pycapsule(lib.HmcIpmRun),
+                                    platform="cpu")
     except Exception as exc:  # any failure means: run the pure-JAX step
         return f"{type(exc).__name__}: {exc}"
     return None
@@ -140,3 +144,27 @@ def unflatten_blocks(flat, like):
         out.append(flat[o:o + n].reshape(Xi.shape))
         o += n
     return tuple(out)
+
+
+KERNELS = ("auto", "ffi", "jax")
+
+
+def use(kernel: str, field: str) -> bool:
+    """Whether a ``kernel`` setting (``"auto"``, ``"ffi"`` or ``"jax"``, named ``field`` in
+    errors) runs the CPU kernel; decided at trace time."""
+    if kernel not in KERNELS:
+        raise ValueError(f"{field}: got {kernel!r}, allowed {KERNELS}")
+    if kernel == "jax":
+        return False
+    if kernel == "ffi":
+        if not available():
+            raise RuntimeError(f"{field} = 'ffi' but the CPU kernel is not available: "
+                               f"{unavailable_reason()}")
+        return True
+    return jax.default_backend() == "cpu" and available()
+
+
+def require() -> None:
+    """Build and register the kernel before a call is traced (or say why it cannot)."""
+    if not available():
+        raise RuntimeError(f"the CPU kernel is not available: {unavailable_reason()}")

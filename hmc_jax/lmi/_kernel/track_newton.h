@@ -209,14 +209,15 @@ struct Entry {
 
 // Work arrays of one group of lanes.
 struct Work {
-  std::vector<V> F, Rp, LS, LiS, Sinv, LZ, LiZ, U, W, dS, dZ, D, tmp, tmp2, fz;
+  std::vector<V> F, Rp, LS, LiS, Sinv, LZ, LiZ, U, W, dS, dZ, D, tmp, tmp2, fz, Dm, SD;
   std::vector<Entry> nz;   // the basis' nonzeros, by block then j (block order)
   std::vector<char> zero;  // (N × blocks): F_j zero on block b in every lane
   std::vector<int> where;  // T → block
   explicit Work(const Layout& lay)
       : F(lay.T), Rp(lay.T), LS(lay.T), LiS(lay.T), Sinv(lay.T), LZ(lay.T), LiZ(lay.T),
         U(lay.N * kMaxK * kMaxK), W(lay.N * kMaxK * kMaxK), dS(lay.T), dZ(lay.T), D(lay.T),
-        tmp(lay.T), tmp2(lay.T), zero(lay.N * lay.k.size()), where(lay.T) {
+        tmp(lay.T), tmp2(lay.T), Dm(lay.T), SD(lay.T), zero(lay.N * lay.k.size()),
+        where(lay.T) {
     for (size_t b = 0; b < lay.k.size(); ++b)
       for (int x = 0; x < lay.k[b] * lay.k[b]; ++x) where[lay.off[b] + x] = static_cast<int>(b);
   }
@@ -260,24 +261,87 @@ inline void evaluate(const Layout& lay, const V* F0, const Work& w, const V* v, 
   for (size_t e = 0; e < w.nz.size(); ++e) F[w.nz[e].t] += v[w.nz[e].j] * w.fz[e];
 }
 
-// One HKM Newton step towards S Z = μ_t I (_jax_track._newton). Returns the healthy lanes.
-inline VM newton(const Layout& lay, const Settings& cfg, const V* F0, V* v, V* S, V* Z,
-                 V* steps, Work& w) {
-  const int N = lay.N, T = lay.T, nb = static_cast<int>(lay.k.size());
-  evaluate(lay, F0, w, v, w.F.data());
-  for (int t = 0; t < T; ++t) w.Rp[t] = w.F[t] - S[t];  // R_p = F(v) − S
-  VM okS = VM{} - 1, okZ = VM{} - 1;
-  for (int b = 0; b < nb; ++b) {
+// ∑ over blocks of tr(X Y) = Σ X[k,l] Y[l,k] (_jax_ipm._tr).
+inline V trace_prod(const Layout& lay, const V* X, const V* Y) {
+  V g = splat(0.0);
+  for (size_t b = 0; b < lay.k.size(); ++b) {
+    const int k = lay.k[b], o = lay.off[b];
+    for (int i = 0; i < k; ++i)
+      for (int j = 0; j < k; ++j) g += X[o + i * k + j] * Y[o + j * k + i];
+  }
+  return g;
+}
+
+// 𝒜*(X)_j = Σ_b Σ_kl F_j[k,l] X[k,l] over the basis' nonzeros (_jax_ipm._adj).
+inline void adjoint(const Layout& lay, const Work& w, const V* X, V* out) {
+  for (int j = 0; j < lay.N; ++j) out[j] = splat(0.0);
+  for (size_t q = 0; q < w.nz.size(); ++q) out[w.nz[q].j] += w.fz[q] * X[w.nz[q].t];
+}
+
+// out = 𝒜(Δv) + R (_jax_ipm._lin plus a residual).
+inline void lin_plus(const Layout& lay, const Work& w, const V* dv, const V* R, V* out) {
+  std::memcpy(out, R, sizeof(V) * lay.T);
+  for (size_t q = 0; q < w.nz.size(); ++q) out[w.nz[q].t] += dv[w.nz[q].j] * w.fz[q];
+}
+
+// Per block: Cholesky factors and inverses of S (and S⁻¹ = L⁻ᵀL⁻¹) and of Z, into w.
+// Returns whether S factored; *okZ whether Z did.
+inline VM factors(const Layout& lay, const V* S, const V* Z, Work& w, VM* okZ) {
+  VM okS = VM{} - 1, oz = VM{} - 1;
+  for (size_t b = 0; b < lay.k.size(); ++b) {
     const int k = lay.k[b], o = lay.off[b];
     okS &= cholesky(S + o, w.LS.data() + o, k);
     tril_inverse(w.LS.data() + o, w.LiS.data() + o, k);
-    gram_lower(w.LiS.data() + o, w.Sinv.data() + o, k);  // S⁻¹ = L⁻ᵀL⁻¹
-    okZ &= cholesky(Z + o, w.LZ.data() + o, k);
+    gram_lower(w.LiS.data() + o, w.Sinv.data() + o, k);
+    oz &= cholesky(Z + o, w.LZ.data() + o, k);
     tril_inverse(w.LZ.data() + o, w.LiZ.data() + o, k);
   }
-  // Schur complement M_jl = Σ_b ⟨L⁻¹F_j, L⁻¹F_l Z⟩ (_jax_ipm._schur), upper triangle
-  // (M is symmetric; the reference symmetrises the full product: equal to rounding)
-  V M[kMaxN * kMaxN];
+  *okZ = oz;
+  return okS;
+}
+
+// The factored Schur complement (_jax_ipm._chol_solver) and its refined solve.
+struct Schur {
+  int N;
+  V M[kMaxN * kMaxN], d[kMaxN], LiM[kMaxN * kMaxN];
+
+  void solve0(const V* r, V* x) const {
+    V dr[kMaxN], y[kMaxN];
+    for (int i = 0; i < N; ++i) dr[i] = d[i] * r[i];
+    for (int i = 0; i < N; ++i) {
+      V s = splat(0.0);
+      for (int l = 0; l <= i; ++l) s += LiM[i * N + l] * dr[l];
+      y[i] = s;
+    }
+    for (int i = 0; i < N; ++i) {
+      V s = splat(0.0);
+      for (int l = i; l < N; ++l) s += LiM[l * N + i] * y[l];
+      x[i] = d[i] * s;
+    }
+  }
+  // x = M⁻¹ rhs with two steps of iterative refinement against M itself
+  void solve(const V* rhs, V* x) const {
+    V res[kMaxN], corr[kMaxN];
+    solve0(rhs, x);
+    for (int it = 0; it < 2; ++it) {
+      for (int j = 0; j < N; ++j) {
+        V s = splat(0.0);
+        for (int l = 0; l < N; ++l) s += M[j * N + l] * x[l];
+        res[j] = rhs[j] - s;
+      }
+      solve0(res, corr);
+      for (int j = 0; j < N; ++j) x[j] += corr[j];
+    }
+  }
+};
+
+// M_jl = Σ_b ⟨L⁻¹F_j, L⁻¹F_l Z⟩ (_jax_ipm._schur; L⁻¹ of S from `factors`), upper
+// triangle mirrored (the reference symmetrises the full product: equal to rounding),
+// factored with diagonal scaling and a ridge where a pivot fails. Returns okM.
+inline VM schur(const Layout& lay, const V* Z, Work& w, Schur& sc) {
+  const int N = lay.N, nb = static_cast<int>(lay.k.size());
+  sc.N = N;
+  V* M = sc.M;
   for (int x = 0; x < N * N; ++x) M[x] = splat(0.0);
   size_t e = 0;
   for (int b = 0; b < nb; ++b) {
@@ -308,69 +372,54 @@ inline VM newton(const Layout& lay, const Settings& cfg, const V* F0, V* v, V* S
   }
   for (int j = 0; j < N; ++j)
     for (int l = j + 1; l < N; ++l) M[l * N + j] = M[j * N + l];
-  // its factorisation with diagonal scaling, a ridge where a pivot fails (_chol_solver)
-  V d[kMaxN], Ms[kMaxN * kMaxN], LM[kMaxN * kMaxN], LiM[kMaxN * kMaxN];
-  for (int j = 0; j < N; ++j) d[j] = 1.0 / vsqrt(nmax(M[j * N + j], splat(1e-300)));
+  V Ms[kMaxN * kMaxN], LM[kMaxN * kMaxN];
+  for (int j = 0; j < N; ++j) sc.d[j] = 1.0 / vsqrt(nmax(M[j * N + j], splat(1e-300)));
   for (int j = 0; j < N; ++j)
-    for (int l = 0; l < N; ++l) Ms[j * N + l] = M[j * N + l] * d[j] * d[l];
+    for (int l = 0; l < N; ++l) Ms[j * N + l] = M[j * N + l] * sc.d[j] * sc.d[l];
   VM okM = cholesky(Ms, LM, N);
-  if (!all(okM)) {
-    V Mr[kMaxN * kMaxN], L2[kMaxN * kMaxN];
-    std::memcpy(Mr, Ms, sizeof(V) * N * N);
-    for (int j = 0; j < N; ++j) Mr[j * N + j] += 1e-12;
-    const VM ok2 = cholesky(Mr, L2, N);
+  if (!all(okM)) {  // near convergence a pivot can round to ≤ 0: Ms + ridge·I there
+    V L2[kMaxN * kMaxN];
+    for (int j = 0; j < N; ++j) Ms[j * N + j] += 1e-12;
+    const VM ok2 = cholesky(Ms, L2, N);
     for (int x = 0; x < N * N; ++x) LM[x] = select(okM, LM[x], L2[x]);
     okM |= ok2;
   }
-  tril_inverse(LM, LiM, N);
-  auto solve0 = [&](const V* r, V* x) {
-    V dr[kMaxN], y[kMaxN];
-    for (int i = 0; i < N; ++i) dr[i] = d[i] * r[i];
-    for (int i = 0; i < N; ++i) {
-      V s = splat(0.0);
-      for (int l = 0; l <= i; ++l) s += LiM[i * N + l] * dr[l];
-      y[i] = s;
-    }
-    for (int i = 0; i < N; ++i) {
-      V s = splat(0.0);
-      for (int l = i; l < N; ++l) s += LiM[l * N + i] * y[l];
-      x[i] = d[i] * s;
-    }
-  };
-  // right-hand side μ_t 𝒜*(S⁻¹) − c − 𝒜*(S⁻¹ R_p Z)
+  tril_inverse(LM, sc.LiM, N);
+  return okM;
+}
+
+// Per block out = P X Q (k×k products through w.tmp).
+inline void sandwich(const Layout& lay, const V* P, const V* X, const V* Q, V* out, Work& w) {
+  for (size_t b = 0; b < lay.k.size(); ++b) {
+    const int k = lay.k[b], o = lay.off[b];
+    matmul(P + o, X + o, w.tmp.data() + o, k);
+    matmul(w.tmp.data() + o, Q + o, out + o, k);
+  }
+}
+
+// One HKM Newton step towards S Z = μ_t I (_jax_track._newton). Returns the healthy lanes.
+inline VM newton(const Layout& lay, const Settings& cfg, const V* F0, V* v, V* S, V* Z,
+                 V* steps, Work& w) {
+  const int N = lay.N, T = lay.T, nb = static_cast<int>(lay.k.size());
+  evaluate(lay, F0, w, v, w.F.data());
+  for (int t = 0; t < T; ++t) w.Rp[t] = w.F[t] - S[t];  // R_p = F(v) − S
+  VM okZ;
+  const VM okS = factors(lay, S, Z, w, &okZ);
+  Schur sc;
+  const VM okM = schur(lay, Z, w, sc);
+  // right-hand side μ_t 𝒜*(S⁻¹) − c − 𝒜*(S⁻¹ R_p Z), as one adjoint of μ_t S⁻¹ − S⁻¹R_pZ
   const V mu_t = cfg.gap_target * vabs(v[cfg.a_index]) / static_cast<double>(lay.nu);
-  for (int b = 0; b < nb; ++b) {
-    const int k = lay.k[b], o = lay.off[b];
-    matmul(w.Sinv.data() + o, w.Rp.data() + o, w.tmp.data() + o, k);
-    matmul(w.tmp.data() + o, Z + o, w.tmp2.data() + o, k);  // S⁻¹ R_p Z
-    for (int x = 0; x < k * k; ++x) w.tmp2[o + x] = mu_t * w.Sinv[o + x] - w.tmp2[o + x];
-  }
-  V rhs[kMaxN];
-  for (int j = 0; j < N; ++j) rhs[j] = splat(0.0);
-  for (size_t q = 0; q < w.nz.size(); ++q) rhs[w.nz[q].j] += w.fz[q] * w.tmp2[w.nz[q].t];
+  sandwich(lay, w.Sinv.data(), w.Rp.data(), Z, w.tmp2.data(), w);
+  for (int t = 0; t < T; ++t) w.tmp2[t] = mu_t * w.Sinv[t] - w.tmp2[t];
+  V rhs[kMaxN], dv[kMaxN];
+  adjoint(lay, w, w.tmp2.data(), rhs);
   rhs[cfg.a_index] -= 1.0;
-  V dv[kMaxN], res[kMaxN], corr[kMaxN];
-  solve0(rhs, dv);
-  for (int it = 0; it < 2; ++it) {  // iterative refinement with M itself
-    for (int j = 0; j < N; ++j) {
-      V s = splat(0.0);
-      for (int l = 0; l < N; ++l) s += M[j * N + l] * dv[l];
-      res[j] = rhs[j] - s;
-    }
-    solve0(res, corr);
-    for (int j = 0; j < N; ++j) dv[j] += corr[j];
-  }
+  sc.solve(rhs, dv);
   // ΔS = 𝒜(Δv) + R_p, ΔZ = sym(μ_t S⁻¹ − Z − S⁻¹ ΔS Z)
-  std::memcpy(w.dS.data(), w.Rp.data(), sizeof(V) * T);
-  for (size_t q = 0; q < w.nz.size(); ++q) w.dS[w.nz[q].t] += dv[w.nz[q].j] * w.fz[q];
-  for (int b = 0; b < nb; ++b) {
-    const int k = lay.k[b], o = lay.off[b];
-    matmul(w.Sinv.data() + o, w.dS.data() + o, w.tmp.data() + o, k);
-    matmul(w.tmp.data() + o, Z + o, w.tmp2.data() + o, k);
-    for (int x = 0; x < k * k; ++x)
-      w.dZ[o + x] = mu_t * w.Sinv[o + x] - Z[o + x] - w.tmp2[o + x];
-    symmetrise(w.dZ.data() + o, k);
-  }
+  lin_plus(lay, w, dv, w.Rp.data(), w.dS.data());
+  sandwich(lay, w.Sinv.data(), w.dS.data(), Z, w.tmp2.data(), w);
+  for (int t = 0; t < T; ++t) w.dZ[t] = mu_t * w.Sinv[t] - Z[t] - w.tmp2[t];
+  for (int b = 0; b < nb; ++b) symmetrise(w.dZ.data() + lay.off[b], lay.k[b]);
   V ap = max_step(lay, w.LiS.data(), w.dS.data(), cfg.step_frac, cfg.bisect, w.D.data());
   V ad = max_step(lay, w.LiZ.data(), w.dZ.data(), cfg.step_frac, cfg.bisect, w.D.data());
   VM fin = finite(ap) & finite(ad);
@@ -385,6 +434,125 @@ inline VM newton(const Layout& lay, const Settings& cfg, const V* F0, V* v, V* S
   steps[0] = ap;
   steps[1] = ad;
   return healthy;
+}
+
+// ---------------------------------------------------------------- interior-point solve
+
+struct IPMSettings {
+  int max_iter, budget, a_index, bisect, bisect_pred;
+  double gap_tol, feas_tol, dual_tol, inf_tol, step_frac, warm_gap;
+};
+
+// The state of _jax_ipm.IPMState for eight lanes.
+struct IPMLanes {
+  std::vector<V> v, S, Z, snap_v, snap_Z;
+  VM done, converged, infeasible, warm, snap_ok, it;
+  V info[3];
+  IPMLanes(const Layout& lay)
+      : v(lay.N), S(lay.T), Z(lay.T), snap_v(lay.N), snap_Z(lay.T) {}
+};
+
+constexpr double kCentreFactor = 10.0;  // _jax_ipm.CENTRE_FACTOR
+
+// One predictor-corrector iteration (_jax_ipm.step) on every lane; `f0` = ‖F₀‖_F.
+inline void ipm_step(const Layout& lay, const IPMSettings& cfg, const V* F0, V f0,
+                     IPMLanes& st, Work& w) {
+  const int N = lay.N, T = lay.T, nb = static_cast<int>(lay.k.size());
+  const double nu = static_cast<double>(lay.nu);
+  // residuals at the state (_jax_ipm.residuals)
+  evaluate(lay, F0, w, st.v.data(), w.F.data());
+  for (int t = 0; t < T; ++t) w.Rp[t] = w.F[t] - st.S[t];
+  V adjZ[kMaxN], rp2 = splat(0.0), rd2 = splat(0.0), ca2 = splat(0.0), dual = splat(0.0);
+  adjoint(lay, w, st.Z.data(), adjZ);
+  for (int jj = 0; jj < N; ++jj) {
+    const V rd = (jj == cfg.a_index ? splat(1.0) : splat(0.0)) - adjZ[jj];
+    rd2 += rd * rd;
+    const V crd = (jj == cfg.a_index ? splat(1.0) : splat(0.0)) - rd;  // c − R_d
+    ca2 += crd * crd;
+  }
+  for (int t = 0; t < T; ++t) {
+    rp2 += w.Rp[t] * w.Rp[t];
+    dual += F0[t] * st.Z[t];
+  }
+  dual = -dual;
+  const V gap = trace_prod(lay, st.S.data(), st.Z.data());
+  const V rel_p = vsqrt(rp2) / (1.0 + f0);
+  const V rel_d = vsqrt(rd2) / 2.0;
+  const V rel_gap = gap / nmax(vabs(st.v[cfg.a_index]), splat(1e-12));
+  const V mu = gap / nu;
+  const VM converged = (rel_p <= cfg.feas_tol) & (rel_d <= cfg.dual_tol) & (rel_gap <= cfg.gap_tol);
+  const VM farkas = (rel_p > cfg.feas_tol) & (dual > 0.0) & (vsqrt(ca2) <= cfg.inf_tol * dual);
+  const VM take_snap = ~st.snap_ok & (rel_p <= cfg.feas_tol) & (rel_gap <= cfg.warm_gap) &
+                       (~st.warm | (st.it >= 1));
+  VM okZ;
+  const VM okS = factors(lay, st.S.data(), st.Z.data(), w, &okZ);  // okZ unused, as there
+  Schur sc;
+  const VM okM = schur(lay, st.Z.data(), w, sc);
+  // base = −c − 𝒜*(S⁻¹R_pZ), and 𝒜*(S⁻¹)
+  V base[kMaxN], adjSinv[kMaxN];
+  sandwich(lay, w.Sinv.data(), w.Rp.data(), st.Z.data(), w.tmp2.data(), w);
+  adjoint(lay, w, w.tmp2.data(), base);
+  for (int jj = 0; jj < N; ++jj) base[jj] = (jj == cfg.a_index ? splat(-1.0) : splat(0.0)) - base[jj];
+  adjoint(lay, w, w.Sinv.data(), adjSinv);
+  const VM centre = st.warm & (st.it == 0) & (rel_gap <= kCentreFactor * cfg.warm_gap);
+
+  std::vector<V>& Dm = w.Dm;  // the corrector's second-order term ΔS_aff ΔZ_aff
+  std::vector<V>& SD = w.SD;  // S⁻¹ D
+  V dv[kMaxN], sigma_mu = splat(0.0), sigma = splat(0.0), ap, ad;
+  for (int half = 0; half < 2; ++half) {
+    // direction for the target σμ and D (zero in the predictor)
+    V rhs[kMaxN], adjSD[kMaxN];
+    if (half == 0) std::fill(SD.begin(), SD.end(), splat(0.0));
+    else for (size_t b = 0; b < lay.k.size(); ++b)
+      matmul(w.Sinv.data() + lay.off[b], Dm.data() + lay.off[b], SD.data() + lay.off[b], lay.k[b]);
+    adjoint(lay, w, SD.data(), adjSD);
+    for (int jj = 0; jj < N; ++jj) rhs[jj] = base[jj] + sigma_mu * adjSinv[jj] - adjSD[jj];
+    sc.solve(rhs, dv);
+    lin_plus(lay, w, dv, w.Rp.data(), w.dS.data());
+    sandwich(lay, w.Sinv.data(), w.dS.data(), st.Z.data(), w.tmp2.data(), w);
+    for (int t = 0; t < T; ++t)
+      w.dZ[t] = sigma_mu * w.Sinv[t] - st.Z[t] - w.tmp2[t] - SD[t];
+    for (int b = 0; b < nb; ++b) symmetrise(w.dZ.data() + lay.off[b], lay.k[b]);
+    const int nbis = half == 0 ? cfg.bisect_pred : cfg.bisect;
+    ap = max_step(lay, w.LiS.data(), w.dS.data(), cfg.step_frac, nbis, w.D.data());
+    ad = max_step(lay, w.LiZ.data(), w.dZ.data(), cfg.step_frac, nbis, w.D.data());
+    if (half == 0) {
+      for (int t = 0; t < T; ++t) {
+        w.tmp[t] = st.S[t] + ap * w.dS[t];
+        w.tmp2[t] = st.Z[t] + ad * w.dZ[t];
+      }
+      const V mu_aff = trace_prod(lay, w.tmp.data(), w.tmp2.data()) / nu;
+      V r = mu_aff / nmax(mu, splat(1e-300));
+      V sig = r * r * r;
+      sig = select(sig < 0.0, splat(0.0), select(sig > 1.0, splat(1.0), sig));  // clip
+      sig = select(centre, splat(1.0), sig);
+      sigma_mu = sig * mu;
+      sigma = sig;
+      for (size_t b = 0; b < lay.k.size(); ++b)
+        matmul(w.dS.data() + lay.off[b], w.dZ.data() + lay.off[b], Dm.data() + lay.off[b], lay.k[b]);
+    }
+  }
+  VM fin = finite(ap) & finite(ad);
+  for (int jj = 0; jj < N; ++jj) fin &= finite(dv[jj]);
+  const VM healthy = okS & okM & fin;
+  const VM move = ~st.done & ~converged & ~farkas & healthy;
+  ap = select(move, ap, splat(0.0));
+  ad = select(move, ad, splat(0.0));
+  for (int jj = 0; jj < N; ++jj) st.snap_v[jj] = select(take_snap, st.v[jj], st.snap_v[jj]);
+  for (int t = 0; t < T; ++t) st.snap_Z[t] = select(take_snap, st.Z[t], st.snap_Z[t]);
+  for (int jj = 0; jj < N; ++jj) st.v[jj] += ap * dv[jj];
+  for (int t = 0; t < T; ++t) st.S[t] += ap * w.dS[t];
+  for (int t = 0; t < T; ++t) st.Z[t] += ad * w.dZ[t];
+  for (int b = 0; b < nb; ++b) symmetrise(st.Z.data() + lay.off[b], lay.k[b]);
+  const VM was_done = st.done;
+  st.done = st.done | converged | farkas | ~healthy;
+  st.converged = st.converged | (~was_done & converged);
+  st.infeasible = st.infeasible | (~was_done & farkas);
+  st.it = st.it - move;  // move is 0 / −1
+  st.info[0] = select(move, ap, st.info[0]);
+  st.info[1] = select(move, ad, st.info[1]);
+  st.info[2] = select(move, sigma, st.info[2]);
+  st.snap_ok = st.snap_ok | take_snap;
 }
 
 // After the iterations, at the final point: whether F_i(v) + margin·I ≻ 0 on every
@@ -469,6 +637,90 @@ inline void run_range(const Layout& lay, const Settings& cfg, int64_t lo, int64_
       out.steps[2 * i + 1] = st[1][u];
       out.gap[i] = gap[u];
       out.rp2[i] = rp2[u];
+    }
+  }
+}
+
+// The solve's iteration loop (_jax_ipm.run with loop = "while") on instances [lo, hi):
+// each lane iterates while it is not done and below its budget (max_iter warm, budget
+// cold), exactly as a vmapped lax.while_loop updates only the lanes whose condition holds.
+struct IPMIO {  // per instance: doubles v (N), S, Z, snap_Z (T), info (3), snap_v (N);
+  double *v, *S, *Z, *info, *snap_v, *snap_Z;  // int32 flags: done, converged,
+  int32_t *done, *converged, *infeasible, *warm, *it, *snap_ok;  // infeasible, warm, it, snap_ok
+};
+
+inline void ipm_run_range(const Layout& lay, const IPMSettings& cfg, int64_t lo, int64_t hi,
+                          const double* F0, const double* Fz, const IPMIO& in, const IPMIO& out) {
+  Work w(lay);
+  const int N = lay.N, T = lay.T;
+  std::vector<V> f0(T);
+  IPMLanes st(lay), nx(lay);
+  auto flag = [&](const int32_t* p, int64_t i0) {
+    VM m;
+    for (int u = 0; u < kLanes; ++u) m[u] = p[std::min(i0 + u, hi - 1)] ? -1 : 0;
+    return m;
+  };
+  for (int64_t i0 = lo; i0 < hi; i0 += kLanes) {
+    gather(F0, i0, hi, T, f0.data());
+    gather_basis(lay, Fz, i0, hi, w);
+    gather(in.v, i0, hi, N, st.v.data());
+    gather(in.S, i0, hi, T, st.S.data());
+    gather(in.Z, i0, hi, T, st.Z.data());
+    gather(in.snap_v, i0, hi, N, st.snap_v.data());
+    gather(in.snap_Z, i0, hi, T, st.snap_Z.data());
+    V info[3];
+    gather(in.info, i0, hi, 3, info);
+    for (int q = 0; q < 3; ++q) st.info[q] = info[q];
+    st.done = flag(in.done, i0);
+    st.converged = flag(in.converged, i0);
+    st.infeasible = flag(in.infeasible, i0);
+    st.warm = flag(in.warm, i0);
+    st.snap_ok = flag(in.snap_ok, i0);
+    for (int u = 0; u < kLanes; ++u) st.it[u] = in.it[std::min(i0 + u, hi - 1)];
+    V f2 = splat(0.0);
+    for (int t = 0; t < T; ++t) f2 += f0[t] * f0[t];
+    const V fn = vsqrt(f2);
+    VM budget;
+    for (int u = 0; u < kLanes; ++u) budget[u] = st.warm[u] ? cfg.max_iter : cfg.budget;
+    for (int k = 0;; ++k) {
+      const VM active = (VM{} + k < budget) & ~st.done;
+      if (!any(active)) break;
+      nx.v = st.v; nx.S = st.S; nx.Z = st.Z; nx.snap_v = st.snap_v; nx.snap_Z = st.snap_Z;
+      nx.done = st.done; nx.converged = st.converged; nx.infeasible = st.infeasible;
+      nx.warm = st.warm; nx.snap_ok = st.snap_ok; nx.it = st.it;
+      for (int q = 0; q < 3; ++q) nx.info[q] = st.info[q];
+      ipm_step(lay, cfg, f0.data(), fn, nx, w);
+      for (int jj = 0; jj < N; ++jj) {
+        st.v[jj] = select(active, nx.v[jj], st.v[jj]);
+        st.snap_v[jj] = select(active, nx.snap_v[jj], st.snap_v[jj]);
+      }
+      for (int t = 0; t < T; ++t) {
+        st.S[t] = select(active, nx.S[t], st.S[t]);
+        st.Z[t] = select(active, nx.Z[t], st.Z[t]);
+        st.snap_Z[t] = select(active, nx.snap_Z[t], st.snap_Z[t]);
+      }
+      st.done = active ? nx.done : st.done;
+      st.converged = active ? nx.converged : st.converged;
+      st.infeasible = active ? nx.infeasible : st.infeasible;
+      st.snap_ok = active ? nx.snap_ok : st.snap_ok;
+      st.it = active ? nx.it : st.it;
+      for (int q = 0; q < 3; ++q) st.info[q] = select(active, nx.info[q], st.info[q]);
+    }
+    scatter(st.v.data(), i0, hi, N, out.v);
+    scatter(st.S.data(), i0, hi, T, out.S);
+    scatter(st.Z.data(), i0, hi, T, out.Z);
+    scatter(st.snap_v.data(), i0, hi, N, out.snap_v);
+    scatter(st.snap_Z.data(), i0, hi, T, out.snap_Z);
+    for (int q = 0; q < 3; ++q) info[q] = st.info[q];
+    scatter(info, i0, hi, 3, out.info);
+    for (int u = 0; u < kLanes && i0 + u < hi; ++u) {
+      const int64_t i = i0 + u;
+      out.done[i] = st.done[u] ? 1 : 0;
+      out.converged[i] = st.converged[u] ? 1 : 0;
+      out.infeasible[i] = st.infeasible[u] ? 1 : 0;
+      out.warm[i] = st.warm[u] ? 1 : 0;
+      out.snap_ok[i] = st.snap_ok[u] ? 1 : 0;
+      out.it[i] = static_cast<int32_t>(st.it[u]);
     }
   }
 }

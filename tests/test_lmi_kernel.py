@@ -1,5 +1,8 @@
-"""The CPU kernel of the tracking step (``hmc_jax.lmi._kernel``) against its reference,
-the pure-JAX step (``_jax_track`` with ``kernel="jax"``).
+"""The CPU kernels (``hmc_jax.lmi._kernel``) against their references: the tracking
+step against the pure-JAX step (``_jax_track`` with ``kernel="jax"``), the solve's
+iteration loop against ``_jax_ipm`` (``IPMConfig.kernel="jax"``) and, through that,
+against numpy's eigenvalues (every certified kernel solution) and Clarabel's optimum
+(tests/test_lmi_jax.py runs its cvxpy comparison through the kernel by default).
 
 The kernel computes the same arithmetic in another summation order, so the two agree
 to rounding, not bit for bit: the tolerances below are a few hundred ulps of the
@@ -17,7 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hmc_jax.lmi import _jax_api as api, _jax_track as trk, _kernel
+from hmc_jax.lmi import _jax_api as api, _jax_ipm as ipm, _jax_track as trk, _kernel
+from test_lmi_jax import _numpy_min_eig, paper_instances
 from test_lmi_track import N, SOLVER, TRACK, _converged, _prob
 
 pytestmark = pytest.mark.skipif(not _kernel.available(),
@@ -195,6 +199,8 @@ def test_kernel_choice_is_checked(monkeypatch):
     without a kernel stops with the reason; ``"auto"`` then runs the JAX step."""
     with pytest.raises(ValueError, match=r"TrackConfig.kernel: got 'gpu', allowed"):
         trk.use_kernel(TRACK._replace(kernel="gpu"))
+    with pytest.raises(ValueError, match=r"IPMConfig.kernel: got 'C', allowed"):
+        _kernel.use("C", "IPMConfig.kernel")
     assert trk.use_kernel(FFI) and not trk.use_kernel(JAX)
     monkeypatch.setattr(_kernel, "_load", lambda: "no C++ compiler on PATH (set CXX)")
     with pytest.raises(RuntimeError, match="not available: no C\\+\\+ compiler"):
@@ -212,3 +218,103 @@ def test_a_failed_build_leaves_nothing_behind(tmp_path, monkeypatch):
     assert list(out.parent.iterdir()) == []
     monkeypatch.setenv("HMC_JAX_KERNEL_CACHE", str(tmp_path / "cache"))
     assert _kernel._library_path().parent == tmp_path / "cache"
+
+
+# ------------------------------------------------------------------ the solve's loop
+
+
+def _solver(kernel, **kw):
+    cfg = api.JaxConfig(ipm=SOLVER.ipm._replace(kernel=kernel, **kw))
+    return jax.jit(jax.vmap(lambda A, B, x, u, y, w: api.solve(_prob(A, B, x, u, y), w, cfg)))
+
+
+@pytest.fixture(scope="module")
+def solves():
+    """24 paper instances (the last two infeasible), cold and then warm on the next
+    state (×0.98), by the JAX loop and by the kernel."""
+    A, B, x, umax, ymax = paper_instances(24, seed=11)
+    args = tuple(jnp.asarray(v) for v in (A, B, x, umax, ymax))
+    w0 = api.warm_init(_prob(*(v[0] for v in args)))
+    W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (24,) + v.shape), w0)
+    args2 = tuple(jnp.asarray(v) for v in (A, B, x * 0.98, umax, ymax))
+    out = {}
+    for kernel in ("jax", "ffi"):
+        f = _solver(kernel)
+        r1, W1 = f(*args, W)
+        r2, _ = f(*args2, W1)
+        out[kernel] = (r1, r2)
+    inst = dict(A=A, B=B, x=x, umax=umax, ymax=ymax)
+    return inst, dict(inst, x=x * 0.98), out
+
+
+def test_kernel_solve_matches_the_jax_loop(solves):
+    """Cold and warm: the same status on every instance, the same iteration count on
+    (nearly) all, ``a`` within 1e-8 and ``K`` within 1e-5 relative where certified
+    (measured at 750 instances: a 7e-9, K 3e-6, iterations equal on 99 %)."""
+    _, _, out = solves
+    for r_j, r_f in zip(out["jax"], out["ffi"]):
+        st = np.asarray(r_j.status)
+        np.testing.assert_array_equal(np.asarray(r_f.status), st)
+        assert np.mean(np.asarray(r_f.iterations) == np.asarray(r_j.iterations)) >= 0.9
+        ok = st == api.CERTIFIED_CODE
+        assert ok.sum() >= 18
+        ea = np.abs(np.asarray(r_f.a)[ok] / np.asarray(r_j.a)[ok] - 1.0)
+        assert ea.max() < 1e-8
+        assert _rel(np.asarray(r_f.K)[ok], np.asarray(r_j.K)[ok]) < 1e-5
+
+
+def test_every_certified_kernel_solution_passes_numpy(solves):
+    """The certificate, checked independently: every LMI matrix at every certified
+    kernel solution has a positive smallest eigenvalue (numpy's eigvalsh); the two
+    forced-infeasible instances come back infeasible."""
+    inst, inst2, out = solves
+    for p, r in ((inst, out["ffi"][0]), (inst2, out["ffi"][1])):
+        st = np.asarray(r.status)
+        for i in np.flatnonzero(st == api.CERTIFIED_CODE):
+            assert _numpy_min_eig(p, i, r) > 0.0, i
+        assert np.all(st[-2:] == api.INFEASIBLE_CODE)
+
+
+def test_kernel_solve_stops_on_the_budget_like_the_loop(solves):
+    """A budget of 3 iterations (cold 5): the same iteration counts, convergence flags
+    and statuses as the JAX loop, whatever is left unconverged."""
+    inst, _, _ = solves
+    args = tuple(jnp.asarray(inst[k]) for k in ("A", "B", "x", "umax", "ymax"))
+    w0 = api.warm_init(_prob(*(v[0] for v in args)))
+    W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (24,) + v.shape), w0)
+    rj, _ = _solver("jax", max_iter=3, cold_iter=5)(*args, W)
+    rf, _ = _solver("ffi", max_iter=3, cold_iter=5)(*args, W)
+    np.testing.assert_array_equal(np.asarray(rf.iterations), np.asarray(rj.iterations))
+    np.testing.assert_array_equal(np.asarray(rf.converged), np.asarray(rj.converged))
+    np.testing.assert_array_equal(np.asarray(rf.status), np.asarray(rj.status))
+    assert np.asarray(rf.iterations).max() == 5
+
+
+def test_kernel_solve_jvp_matches_differences(solves):
+    """``jax.jvp`` of a warm kernel solve in the state (its rule: the JAX loop's forward
+    derivative) against central differences of the kernel's own ``a`` (h = 1e-4 of the
+    state's size; instances whose iteration count changes between x ± h left out)."""
+    inst, _, out = solves
+    args = [jnp.asarray(inst[k]) for k in ("A", "B", "x", "umax", "ymax")]
+    w0 = api.warm_init(_prob(*(v[0] for v in args)))
+    W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (24,) + v.shape), w0)
+    f = _solver("ffi")
+    _, W1 = f(*args, W)
+    x = args[2]
+    dx = jnp.asarray(np.random.default_rng(3).normal(size=np.shape(x))
+                     * np.abs(np.asarray(x)).max(axis=1, keepdims=True))
+
+    def g(xx):
+        r, _ = f(args[0], args[1], xx, args[3], args[4], W1)
+        return r.a, r.iterations
+
+    (a, it), (da, _) = jax.jvp(g, (x * 0.98,), (dx,))
+    h = 1e-4
+    ap, ip = g(x * 0.98 + h * dx)
+    am, im = g(x * 0.98 - h * dx)
+    ok = (np.asarray(ip) == np.asarray(im)) & (np.asarray(ip) == np.asarray(it)) & np.isfinite(
+        np.asarray(a))
+    assert ok.sum() >= 10
+    fd = (np.asarray(ap) - np.asarray(am)) / (2 * h)
+    np.testing.assert_allclose(np.asarray(da)[ok], fd[ok], rtol=1e-4,
+                               atol=1e-6 * np.abs(np.asarray(a)[ok]).max())
