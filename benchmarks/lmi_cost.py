@@ -19,6 +19,9 @@ Cholesky factors and inverses of every S block), ``schur`` (+ the Schur compleme
 at the point, from its affine basis: the certificate decision) against ``jacobi_cert``
 (Jacobi eigenvalues of the same matrices).
 ``identifier``: ``benchmarks/identifier_cost.py`` (three channels, per draw-step).
+The pieces are the pure-JAX ones (``kernel="jax"``); ``*_kernel``: the same whole
+calls (the tracking step, the warm solve) with the CPU kernel (``lmi._kernel``), on the
+same data in the same run.
 Wall times on a shared 2-core CPU are noisy (±30 % between identical runs here): each
 piece is the best of ``--repeats`` runs.
 """
@@ -52,7 +55,10 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
     inst = draw(args.n, seed=0, infeasible_frac=0.0)
-    cfg = lmi.JaxConfig(ipm=lmi.IPMConfig(max_iter=16, cold_iter=30, unroll=True))
+    # the pieces are the pure-JAX ones (kernel="jax"); the CPU kernel's whole calls are
+    # timed beside them on the same data (``*_kernel``)
+    cfg = lmi.JaxConfig(ipm=lmi.IPMConfig(max_iter=16, cold_iter=30, unroll=True, kernel="jax"))
+    cfg_k = cfg._replace(ipm=cfg.ipm._replace(kernel="ffi"))
 
     def prob(A, B, x, umax, ymax):
         kw = kw_of({"umax": umax, "ymax": ymax})
@@ -102,14 +108,24 @@ def main(argv=None):
     out["us_per_instance_full_warm_solve"] = timeit(solve)
     resw, _ = solve(*a2, W1)
     out["warm_iterations_mean"] = float(np.mean(np.asarray(resw.iterations)))
+    solve_k = jax.jit(jax.vmap(lambda A, B, x, u, y, w: lmi.jax_solve(prob(A, B, x, u, y), w,
+                                                                      cfg_k)))
+    out["us_per_instance_full_warm_solve_kernel"] = timeit(solve_k)
+    resk, _ = solve_k(*a2, W1)
+    out["warm_iterations_mean_kernel"] = float(np.mean(np.asarray(resk.iterations)))
+    out["warm_status_same_kernel"] = bool(np.array_equal(np.asarray(resk.status),
+                                                         np.asarray(resw.status)))
 
     # the path-following step and its pieces
-    tc = lmi.TrackConfig(margin=cfg.ipm.margin, unroll=True)
+    tc = lmi.TrackConfig(margin=cfg.ipm.margin, unroll=True, kernel="jax")
     T1 = jax.jit(jax.vmap(lambda A, B, x, u, y, w: lmi.track_from_warm(prob(A, B, x, u, y), w, tc)))(
         *args_of(inst), W1)
     V = jax.vmap
     out["us_per_instance_track_step"] = timeit(jax.jit(V(
         lambda A, B, x, u, y, t: lmi.track_step(prob(A, B, x, u, y), t, tc))), *a2, T1)
+    tk = tc._replace(kernel="ffi")
+    out["us_per_instance_track_step_kernel"] = timeit(jax.jit(V(
+        lambda A, B, x, u, y, t: lmi.track_step(prob(A, B, x, u, y), t, tk))), *a2, T1)
 
     def point(A, B, x, u, y, t):
         p = prob(A, B, x, u, y)
@@ -148,7 +164,11 @@ def main(argv=None):
         "iteration_us": {"target": "<= 15", "value": out["us_per_instance_newton"],
                          "met": bool(out["us_per_instance_newton"] <= 15)},
         "certificate_us": {"target": "<= 5", "value": out["us_per_instance_pivot_cert"],
-                           "met": bool(out["us_per_instance_pivot_cert"] <= 5)}}
+                           "met": bool(out["us_per_instance_pivot_cert"] <= 5)},
+        # issue 19: one tracking channel-step (Newton step, basis, certificate), the
+        # engine's default (the kernel on a CPU)
+        "track_step_us": {"target": "<= 30", "value": out["us_per_instance_track_step_kernel"],
+                          "met": bool(out["us_per_instance_track_step_kernel"] <= 30)}}
     text = json.dumps(out, indent=2)
     print(text)
     if args.json:

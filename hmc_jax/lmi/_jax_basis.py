@@ -195,3 +195,88 @@ def _combine(dext, idx, coef):
     for t in range(1, idx.shape[0]):
         acc = acc + coef[t] * dext[idx[t]]
     return acc
+
+
+class FlatPlan(NamedTuple):
+    """:func:`plan` in the CPU kernel's layout (``lmi._kernel``): every LMI block of every
+    group flattened and concatenated (``T = Σ k²`` entries), the basis as ``(N, T)``."""
+
+    idx0: np.ndarray    # (terms, T) int
+    coef0: np.ndarray   # (terms, T)
+    idxz: np.ndarray    # (terms, nnz) int: the entries at ``nz`` only
+    coefz: np.ndarray   # (terms, nnz)
+    eye: np.ndarray     # (T,) 1 on the blocks' diagonals
+    diag: tuple         # per group (nb·k,) the flat positions of its diagonals
+    shapes: tuple       # per group ((nb, k, k), (nb, N, k, k))
+    sizes: tuple        # every block's k, in order
+    nz: tuple           # the structurally nonzero positions j·T + t of the (N, T) basis
+    nz_j: np.ndarray    # their j
+    nz_t: np.ndarray    # their t
+    diag_of: np.ndarray  # (diagonal positions, c) entries of nz on each block diagonal
+    #                      position (group order), padded with len(nz)
+
+
+def _pad_terms(idx, coef, terms, zero_slot):
+    extra = terms - idx.shape[0]
+    if extra:
+        idx = np.concatenate([idx, np.full((extra,) + idx.shape[1:], zero_slot, idx.dtype)])
+        coef = np.concatenate([coef, np.zeros((extra,) + coef.shape[1:])])
+    return idx, coef
+
+
+@lru_cache(maxsize=None)
+def flat_plan(st) -> FlatPlan:
+    """The gather plan of :func:`plan`, permuted once into the kernel's layout, so that
+    the basis is produced in that layout by one gather (no transpose, no concatenate)."""
+    plans, _ = plan(st)
+    N, zero = st.n_vars, n_data(st) + 1
+    terms = max(max(p.idx0.shape[0], p.idxz.shape[0]) for p in plans)
+    i0, c0, iz, cz, eye, diag, shapes, sizes, off = [], [], [], [], [], [], [], [], 0
+    for p in plans:
+        nb, _, k, _ = p.shapez
+        a, b = _pad_terms(p.idx0, p.coef0, terms, zero)
+        i0.append(a)
+        c0.append(b)
+        a, b = _pad_terms(p.idxz, p.coefz, terms, zero)
+        # (terms, nb, N, k, k) → (terms, N, nb·k·k)
+        perm = lambda x: np.moveaxis(x.reshape((terms, nb, N, k, k)), 2, 1).reshape(  # noqa: E731
+            terms, N, nb * k * k)
+        iz.append(perm(a))
+        cz.append(perm(b))
+        eye.append(np.tile(np.eye(k).ravel(), nb))
+        diag.append(off + (np.arange(nb)[:, None] * k * k + np.arange(k) * (k + 1)).ravel())
+        shapes.append(((nb, k, k), (nb, N, k, k)))
+        sizes += [k] * nb
+        off += nb * k * k
+    T = off
+    iz = np.concatenate(iz, axis=2).reshape(terms, N * T)
+    cz = np.concatenate(cz, axis=2).reshape(terms, N * T)
+    nz = np.flatnonzero(np.any(cz != 0.0, axis=0))  # every other entry is 0 for all data
+    nz_j, nz_t = nz // T, nz % T
+    dpos = np.concatenate(diag)
+    rows = [np.flatnonzero(nz_t == p) for p in dpos]
+    width = max(1, max(len(r) for r in rows))
+    diag_of = np.full((len(dpos), width), len(nz), dtype=np.int64)
+    for i, r in enumerate(rows):
+        diag_of[i, :len(r)] = r
+    return FlatPlan(np.concatenate(i0, axis=1), np.concatenate(c0, axis=1), iz[:, nz], cz[:, nz],
+                    np.concatenate(eye), tuple(diag), tuple(shapes), tuple(sizes),
+                    tuple(int(e) for e in nz), nz_j, nz_t, diag_of)
+
+
+def gather_flat(st, data: LMIData, margin):
+    """``(F0 − margin·I, values, plan)`` of one instance in the kernel's layout: ``F0``
+    flat ``(T,)``, the basis as its values at the structural nonzeros ``plan.nz`` of the
+    ``(N, T)`` matrix (166 of 2,145 for the paper's channel: the rest is zero for every
+    data), and the :class:`FlatPlan`."""
+    fp = flat_plan(st)
+    dext = flat_data(st, data)
+    F0 = _combine(dext, fp.idx0, fp.coef0) - margin * fp.eye
+    return F0, _combine(dext, fp.idxz, fp.coefz), fp
+
+
+def dense_flat(values, fp: FlatPlan, N: int):
+    """The ``(N, T)`` basis from its values at ``fp.nz`` (zeros elsewhere)."""
+    T = len(fp.eye)
+    return jnp.zeros(N * T, values.dtype).at[np.asarray(fp.nz, dtype=np.int64)].set(
+        values).reshape(N, T)

@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _jax_basis
 from . import _jax_ipm as ipm
 from . import _kernel
 from ._jax_api import WarmStart, _dep_scale, _normalised_point, _rescale_dual
@@ -134,6 +135,37 @@ def _rescaled(groups, S, Z, rho):
     return S, _rescale_dual(groups, Z, rho)
 
 
+def _dep_flat(vals, fp):
+    """``_jax_api._dep_scale``'s test on the flat basis: per group (nb, k), whether the
+    diagonal entry depends on ``v`` (some basis value there is nonzero)."""
+    nzv = jnp.concatenate([vals != 0.0, jnp.zeros(1, bool)])
+    flags = jnp.any(nzv[fp.diag_of], axis=1)
+    out, o = [], 0
+    for (sh0, _) in fp.shapes:
+        n = sh0[0] * sh0[1]
+        out.append(flags[o:o + n].reshape(sh0[:2]))
+        o += n
+    return out
+
+
+def _kernel_iterate(F0f, vals, fp, v, S, Z, healthy, count, a_index, config):
+    """:func:`_checked_jax` in the CPU kernel; S, Z as tuples of groups in and out."""
+    static = _Static(fp.shapes, fp.sizes, fp.nz, count, a_index, config)
+    v, S2, Z2, healthy, steps, pivots, gap, rp2 = _ffi_wrapped(
+        F0f, vals, v, _kernel.flatten_blocks(S), _kernel.flatten_blocks(Z), healthy, static)
+    return (v, _kernel.unflatten_blocks(S2, S), _kernel.unflatten_blocks(Z2, Z), healthy,
+            steps, pivots, gap, rp2)
+
+
+def _rescaled_dep(dep, S, Z, rho):
+    """:func:`_rescaled` with the rows whose diagonal depends on ``v`` given (per group
+    (nb, k) booleans: ``_jax_api._dep_scale``'s test, on the flat basis)."""
+    ts = [jnp.where(d, rho, 1.0) for d in dep]
+    S = tuple(t[..., :, None] * Si * t[..., None, :] for Si, t in zip(S, ts))
+    Z = tuple(rho**2 * Zi / (t[..., :, None] * t[..., None, :]) for Zi, t in zip(Z, ts))
+    return S, Z
+
+
 def _x0(st, problem, X):
     """Normalised ``X̃ = diag(1/umax) X₀ diag(1/umax)`` → ``X₀``."""
     if not st.has_umax:
@@ -168,14 +200,27 @@ def from_warm(problem: JaxProblem, warm: WarmStart,
     """
     st = structure(problem)
     data, s, w = normalise(problem, config.x_floor)
-    groups, _ = affine_blocks(st, data, config.margin)
     v = _normalised_point(st, problem, warm.Q, warm.Y, warm.a, warm.X0, s, w)
-    S = evaluate(groups, v)
-    _, Z = _rescaled(groups, (), warm.Z, jnp.where(warm.s > 0, warm.s, s) / s)
+    rho = jnp.where(warm.s > 0, warm.s, s) / s
+    kern = config.recentre > 0 and use_kernel(config)
+    if kern:
+        F0f, vals, fp = _jax_basis.gather_flat(st, data, config.margin)
+        like = tuple(jnp.zeros(sh0) for sh0, _ in fp.shapes)
+        S = _kernel.unflatten_blocks(F0f.at[fp.nz_t].add(vals * v[fp.nz_j]), like)  # F(v)
+        _, Z = _rescaled_dep(_dep_flat(vals, fp), like, warm.Z, rho)
+    else:
+        groups, _ = affine_blocks(st, data, config.margin)
+        S = evaluate(groups, v)
+        _, Z = _rescaled(groups, (), warm.Z, rho)
     ok = warm.valid & jnp.all(jnp.isfinite(v))
     for X in S + Z:
         ok = ok & jnp.all(pd_verdict(jnp.where(jnp.isfinite(X), X, -1.0)))
-    v, S, Z, ok = _iterate(groups, v, S, Z, ok, config.recentre, st.a_index, config)[:4]
+    if kern:
+        v, S, Z, ok = _kernel_iterate(F0f, vals, fp, v, S, Z, ok, config.recentre,
+                                      st.a_index, config)[:4]
+    else:
+        v, S, Z, ok = _checked_jax(groups, v, S, Z, ok, config.recentre, st.a_index,
+                                   config)[:4]
     Qn, Yn, an, Xn = unpack(st, v)
     return TrackState(Q=s**2 * Qn, Y=s**2 * Yn, a=w**2 * s**2 * an, X0=_x0(st, problem, Xn),
                       S=S, Z=Z, s=s, valid=ok)
@@ -215,18 +260,12 @@ def use_kernel(config: TrackConfig) -> bool:
     return _kernel.use(config.kernel, "TrackConfig.kernel")
 
 
-def _iterate(groups, v, S, Z, healthy, count: int, a_index: int, config: TrackConfig):
-    """``count`` Newton steps on the same data, then the check at the final point:
-    ``(v, S, Z, healthy, steps, pivots, gap, rp2)`` with ``pivots`` whether every
-    ``F_i(v) + margin·I`` has positive Cholesky pivots (the certificate's decision),
-    ``gap = Σ tr(S Z)`` and ``rp2 = ‖F(v) − S‖²_F``. The CPU kernel or the JAX loop."""
-    if count > 0 and use_kernel(config):
-        return _iterate_ffi(groups, v, S, Z, healthy, count, a_index, config)
-    return _checked_jax(groups, v, S, Z, healthy, count, a_index, config)
-
-
 def _checked_jax(groups, v, S, Z, healthy, count: int, a_index: int, config: TrackConfig):
-    """:func:`_iterate` in JAX: :func:`_iterate_jax`, then the check."""
+    """``count`` Newton steps on the same data (:func:`_iterate_jax`), then the check at
+    the final point: ``(v, S, Z, healthy, steps, pivots, gap, rp2)`` with ``pivots``
+    whether every ``F_i(v) + margin·I`` has positive Cholesky pivots (the certificate's
+    decision), ``gap = Σ tr(S Z)`` and ``rp2 = ‖F(v) − S‖²_F``. The kernel
+    (:func:`_ffi_wrapped`) computes the same tuple."""
     v, S, Z, healthy, steps = _iterate_jax(groups, v, S, Z, healthy, count, a_index, config)
     F = evaluate(groups, v)
     pivots = jnp.asarray(True)
@@ -237,31 +276,23 @@ def _checked_jax(groups, v, S, Z, healthy, count: int, a_index: int, config: Tra
     return v, S, Z, healthy, steps, pivots, ipm._tr(S, Z), rp2
 
 
-def _iterate_ffi(groups, v, S, Z, healthy, count: int, a_index: int, config: TrackConfig):
-    """:func:`_iterate_jax` in the CPU kernel (``lmi._kernel``), on flattened blocks."""
-    F0, Fz, sizes = _kernel.flatten_groups(groups)
-    v2, S2, Z2, ok, steps, piv, gap, rp2 = _ffi_wrapped(
-        F0, Fz, v, _kernel.flatten_blocks(S), _kernel.flatten_blocks(Z), healthy,
-                                         _Static(tuple((g.F0.shape, g.Fz.shape) for g in groups),
-                                                 tuple(sizes), count, a_index, config))
-    return (v2, _kernel.unflatten_blocks(S2, S), _kernel.unflatten_blocks(Z2, Z),
-            ok, steps, piv, gap, rp2)
-
-
 class _Static(NamedTuple):
     """The non-differentiable arguments of the kernel call (hashable)."""
 
     shapes: Any
     sizes: tuple
+    nz: tuple  # the basis' structural nonzeros j·T + t (``_jax_basis.FlatPlan``)
     count: int
     a_index: int
     config: TrackConfig
 
 
-def _jax_on_flat(F0, Fz, v, S, Z, healthy, static):
-    """:func:`_iterate_jax` on the kernel's flat layout (the kernel's JVP reference)."""
+def _jax_on_flat(F0, vals, v, S, Z, healthy, static):
+    """:func:`_checked_jax` on the kernel's flat layout (the kernel's JVP reference)."""
     groups, o = [], 0
     N = v.shape[-1]
+    T = F0.shape[-1]
+    Fz = jnp.zeros(N * T, vals.dtype).at[np.asarray(static.nz, np.int64)].set(vals).reshape(N, T)
     for (s0, sz) in static.shapes:
         n = int(np.prod(s0))
         nb, k = s0[0], s0[-1]
@@ -277,7 +308,9 @@ def _jax_on_flat(F0, Fz, v, S, Z, healthy, static):
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(6,))
-def _ffi_wrapped(F0, Fz, v, S, Z, healthy, static):
+def _ffi_wrapped(F0, vals, v, S, Z, healthy, static):
+    """The kernel: ``_checked_jax``'s tuple from the flat F0, the basis values at
+    ``static.nz``, the point and the flat S, Z blocks."""
     _kernel.require()  # builds and registers the target before any lowering
     cfg = static.config
     f, i = v.dtype, jnp.int32
@@ -287,7 +320,9 @@ def _ffi_wrapped(F0, Fz, v, S, Z, healthy, static):
            jax.ShapeDtypeStruct((), f), jax.ShapeDtypeStruct((), f))
     v, S, Z, ok, steps, piv, gap, rp2 = jax.ffi.ffi_call(
         _kernel.TARGET, out, vmap_method="broadcast_all")(
-        F0, Fz, v, S, Z, healthy.astype(i), sizes=np.asarray(static.sizes, np.int64),
+        F0, vals, v, S, Z, healthy.astype(i), sizes=np.asarray(static.sizes, np.int64),
+        nz_j=np.asarray(static.nz, np.int64) // F0.shape[-1],
+        nz_t=np.asarray(static.nz, np.int64) % F0.shape[-1],
         count=np.int64(static.count), a_index=np.int64(static.a_index),
         bisect=np.int64(cfg.bisect), gap_target=np.float64(cfg.gap_target),
         step_frac=np.float64(cfg.step_frac), margin=np.float64(cfg.margin),
@@ -324,16 +359,25 @@ def step(problem: JaxProblem, state: TrackState, config: TrackConfig = TrackConf
     """
     st = structure(problem)
     data, s, w = normalise(problem, config.x_floor)
-    groups, _ = affine_blocks(st, data, config.margin)
     v = _normalised_point(st, problem, state.Q, state.Y, state.a, state.X0, s, w)
-    S, Z = _rescaled(groups, state.S, state.Z, state.s / s)
     healthy = state.valid & jnp.all(jnp.isfinite(v))
-    v, S, Z, healthy, steps, pivots, gap, rp2 = _iterate(
-        groups, v, S, Z, healthy, config.iterations, st.a_index, config)
+    if config.iterations > 0 and use_kernel(config):
+        # the basis gathered straight into the kernel's flat layout (no dense groups,
+        # no transpose or concatenate: docs/engine.md, "The CPU kernel")
+        F0f, vals, fp = _jax_basis.gather_flat(st, data, config.margin)
+        S, Z = _rescaled_dep(_dep_flat(vals, fp), state.S, state.Z, state.s / s)
+        v, S, Z, healthy, steps, pivots, gap, rp2 = _kernel_iterate(
+            F0f, vals, fp, v, S, Z, healthy, config.iterations, st.a_index, config)
+        f0 = jnp.sqrt(jnp.sum(F0f ** 2))
+    else:
+        groups, _ = affine_blocks(st, data, config.margin)
+        S, Z = _rescaled(groups, state.S, state.Z, state.s / s)
+        v, S, Z, healthy, steps, pivots, gap, rp2 = _checked_jax(
+            groups, v, S, Z, healthy, config.iterations, st.a_index, config)
+        f0 = jnp.sqrt(sum(jnp.sum(g.F0 ** 2) for g in groups))
     Qn, Yn, an, Xn = unpack(st, v)
     K, okK = spd_solve(Qn, Yn, config.unroll)
     certified = healthy & pivots & okK & jnp.all(jnp.isfinite(K))
-    f0 = jnp.sqrt(sum(jnp.sum(g.F0 ** 2) for g in groups))
     rel_p = jnp.sqrt(rp2) / (1.0 + f0)
     Q, Y, a, X0 = s**2 * Qn, s**2 * Yn, w**2 * s**2 * an, _x0(st, problem, Xn)
     nxt = TrackState(Q=Q, Y=Y, a=a, X0=X0, S=S, Z=Z, s=s, valid=healthy)

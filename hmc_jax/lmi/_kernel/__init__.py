@@ -14,8 +14,8 @@ Building. ``track_newton.cc`` includes the XLA FFI headers that jaxlib ships
 (``jax.ffi.include_dir()``) and is compiled with the C++ compiler on ``PATH``
 (``$CXX`` or ``c++``) into a cache folder (``$HMC_JAX_KERNEL_CACHE``, else
 ``~/.cache/hmc_jax/kernels``), once per source, jaxlib version, compiler flags and
-CPU model; a finished build is moved into place atomically, so parallel processes
-(pytest-xdist) never load a half-written library. No compiler, or a failed build:
+CPU model; one process builds while the others wait on a lock file, and the library
+is moved into place atomically, so no process ever loads a half-written one. No compiler, or a failed build:
 :func:`available` is False, with the reason in :func:`unavailable_reason`, and the
 engine runs the pure-JAX step (``TrackConfig.kernel`` / ``IPMConfig.kernel`` =
 ``"auto"``) or stops with that reason (``"ffi"``).
@@ -35,6 +35,11 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+try:  # POSIX: builds serialised by a lock file
+    import fcntl
+except ImportError:  # elsewhere each process builds (the atomic move still holds)
+    fcntl = None
 
 _SOURCE = Path(__file__).with_name("track_newton.cc")
 TARGET = "hmc_track_newton"
@@ -94,7 +99,14 @@ def _load() -> str | None:
     try:
         path = _library_path()
         if not path.exists():
-            _build(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            # one build at a time (pytest-xdist workers, Dask workers on one host): the
+            # others wait on the lock and then find the library
+            with open(path.with_suffix(".lock"), "w") as lock:
+                if fcntl is not None:
+                    fcntl.flock(lock, fcntl.LOCK_EX)
+                if not path.exists():
+                    _build(path)
         lib = ctypes.cdll.LoadLibrary(str(path))
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.HmcTrackNewton),
                                     platform="cpu")

@@ -61,6 +61,7 @@ ffi::Error TrackNewtonImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F64> F0,
                            ffi::Buffer<ffi::F64> Fz, ffi::Buffer<ffi::F64> v_in,
                            ffi::Buffer<ffi::F64> S_in, ffi::Buffer<ffi::F64> Z_in,
                            ffi::Buffer<ffi::S32> ok_in, ffi::Span<const int64_t> sizes,
+                           ffi::Span<const int64_t> nz_j, ffi::Span<const int64_t> nz_t,
                            int64_t count, int64_t a_index, int64_t bisect, double gap_target,
                            double step_frac, double margin, int64_t threads,
                            ffi::ResultBuffer<ffi::F64> v, ffi::ResultBuffer<ffi::F64> S,
@@ -76,9 +77,15 @@ ffi::Error TrackNewtonImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F64> F0,
   if (static_cast<int64_t>(S_in.element_count()) != batch * lay.T ||
       static_cast<int64_t>(Z_in.element_count()) != batch * lay.T ||
       static_cast<int64_t>(F0.element_count()) != batch * lay.T ||
-      static_cast<int64_t>(Fz.element_count()) != batch * lay.N * lay.T ||
+      static_cast<int64_t>(Fz.element_count()) != batch * static_cast<int64_t>(nz_j.size()) ||
+      nz_t.size() != nz_j.size() ||
       static_cast<int64_t>(ok_in.element_count()) != batch)
     return ffi::Error::InvalidArgument("track_newton: operand sizes do not match the blocks");
+  for (size_t e = 0; e < nz_j.size(); ++e)
+    if (nz_j[e] < 0 || nz_j[e] >= lay.N || nz_t[e] < 0 || nz_t[e] >= lay.T)
+      return ffi::Error::InvalidArgument("track_newton: a basis entry outside (N, T)");
+  const Pattern pat = make_pattern(lay, nz_j.begin(), nz_t.begin(),
+                                   static_cast<int64_t>(nz_j.size()));
   if (batch == 0) return ffi::Error::Success();
   const Settings cfg{static_cast<int>(count), static_cast<int>(a_index),
                      static_cast<int>(bisect), gap_target, step_frac, margin};
@@ -86,7 +93,8 @@ ffi::Error TrackNewtonImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F64> F0,
                     steps->typed_data(), gap->typed_data(), rp2->typed_data(),
                     ok->typed_data(),    pivots->typed_data()};
   auto work = [&](int64_t lo, int64_t hi) {
-    run_range(lay, cfg, lo, hi, F0.typed_data(), Fz.typed_data(), v_in.typed_data(),
+    run_range(lay, cfg, lo, hi, F0.typed_data(), pat, Fz.typed_data(),
+              static_cast<int64_t>(nz_j.size()), v_in.typed_data(),
               S_in.typed_data(), Z_in.typed_data(), ok_in.typed_data(), out);
   };
   parallel(pool, batch, threads, work);
@@ -150,12 +158,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(HmcTrackNewton, TrackNewtonImpl,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::Buffer<ffi::F64>>()  // F0
-                                  .Arg<ffi::Buffer<ffi::F64>>()  // Fz
+                                  .Arg<ffi::Buffer<ffi::F64>>()  // Fz at (nz_j, nz_t)
                                   .Arg<ffi::Buffer<ffi::F64>>()  // v
                                   .Arg<ffi::Buffer<ffi::F64>>()  // S
                                   .Arg<ffi::Buffer<ffi::F64>>()  // Z
                                   .Arg<ffi::Buffer<ffi::S32>>()  // ok
                                   .Attr<ffi::Span<const int64_t>>("sizes")
+                                  .Attr<ffi::Span<const int64_t>>("nz_j")
+                                  .Attr<ffi::Span<const int64_t>>("nz_t")
                                   .Attr<int64_t>("count")
                                   .Attr<int64_t>("a_index")
                                   .Attr<int64_t>("bisect")

@@ -255,6 +255,56 @@ inline void gather_basis(const Layout& lay, const double* Fz, int64_t lo, int64_
   }
 }
 
+// The basis given as its structural nonzeros: per entry e its j and flat position t
+// (static, the same for every instance) and, per instance, the values Fz (nnz). The
+// entries are ordered by (block, j) once here; per lane group only the values move.
+struct Pattern {
+  std::vector<Entry> nz;    // by block, then j, then position
+  std::vector<int> source;  // entry → index into the instance's values
+  std::vector<char> zero;   // (N × blocks)
+};
+
+inline Pattern make_pattern(const Layout& lay, const int64_t* js, const int64_t* ts,
+                            int64_t nnz) {
+  const int nb = static_cast<int>(lay.k.size());
+  std::vector<int> where(lay.T);
+  for (int b = 0; b < nb; ++b)
+    for (int x = 0; x < lay.k[b] * lay.k[b]; ++x) where[lay.off[b] + x] = b;
+  std::vector<Entry> tmp;
+  for (int64_t e = 0; e < nnz; ++e) {
+    const int t = static_cast<int>(ts[e]), b = where[t], k = lay.k[b], rc = t - lay.off[b];
+    tmp.push_back({static_cast<int>(js[e]), b, rc / k, rc % k, t});
+  }
+  std::vector<int> idx(tmp.size());
+  for (size_t e = 0; e < idx.size(); ++e) idx[e] = static_cast<int>(e);
+  std::stable_sort(idx.begin(), idx.end(), [&](int a, int c) {
+    return tmp[a].b != tmp[c].b ? tmp[a].b < tmp[c].b : tmp[a].j < tmp[c].j;
+  });
+  Pattern p;
+  p.zero.assign(lay.N * nb, 1);
+  for (int e : idx) {
+    p.nz.push_back(tmp[e]);
+    p.source.push_back(e);
+    p.zero[tmp[e].j * nb + tmp[e].b] = 0;
+  }
+  return p;
+}
+
+// The values of instances lo..lo+7 (the last repeated past hi) in the pattern's order.
+inline void gather_values(const Pattern& p, const double* vals, int64_t nnz, int64_t lo,
+                          int64_t hi, Work& w) {
+  w.nz = p.nz;
+  w.zero = p.zero;
+  w.fz.resize(p.nz.size());
+  const double* src[kLanes];
+  for (int u = 0; u < kLanes; ++u) src[u] = vals + std::min(lo + u, hi - 1) * nnz;
+  for (size_t e = 0; e < p.nz.size(); ++e) {
+    V x;
+    for (int u = 0; u < kLanes; ++u) x[u] = src[u][p.source[e]];
+    w.fz[e] = x;
+  }
+}
+
 // F0 + Σ_j v_j F_j on every block.
 inline void evaluate(const Layout& lay, const V* F0, const Work& w, const V* v, V* F) {
   std::memcpy(F, F0, sizeof(V) * lay.T);
@@ -606,15 +656,15 @@ struct Outputs {
 
 // Instances [lo, hi): `count` Newton steps each, then the check at the final point.
 inline void run_range(const Layout& lay, const Settings& cfg, int64_t lo, int64_t hi,
-                      const double* F0, const double* Fz, const double* v_in,
-                      const double* S_in, const double* Z_in, const int32_t* ok_in,
-                      const Outputs& out) {
+                      const double* F0, const Pattern& pat, const double* Fz, int64_t nnz,
+                      const double* v_in, const double* S_in, const double* Z_in,
+                      const int32_t* ok_in, const Outputs& out) {
   Work w(lay);
   const int N = lay.N, T = lay.T;
   std::vector<V> f0(T), v(N), S(T), Z(T);
   for (int64_t i0 = lo; i0 < hi; i0 += kLanes) {
     gather(F0, i0, hi, T, f0.data());
-    gather_basis(lay, Fz, i0, hi, w);
+    gather_values(pat, Fz, nnz, i0, hi, w);
     gather(v_in, i0, hi, N, v.data());
     gather(S_in, i0, hi, T, S.data());
     gather(Z_in, i0, hi, T, Z.data());
