@@ -17,7 +17,11 @@ jittable, vmappable JAX backend (:class:`JaxLMIResult`, :class:`WarmStart`,
   (their integer codes as data under ``jit``), :func:`status_names`.
 
 The pieces of one interior-point iteration, for benchmarks that time them, are
-:mod:`hmc_jax.lmi.pieces`. See docs/lmi.md.
+:mod:`hmc_jax.lmi.pieces`. See docs/lmi.md. On a CPU the solve's iteration loop and the
+tracking step's Newton steps run in a C++ kernel through ``jax.ffi`` (``_kernel``; the
+same arithmetic to rounding, the pure-JAX iteration kept as reference, GPU path and
+derivative: ``IPMConfig.kernel``, ``TrackConfig.kernel``; docs/engine.md, "The CPU
+kernel").
 
 Stage 3 of study → models → lmi → loops → campaign → analysis → robust → cli: a problem
 comes in as arrays, so it imports only ``errors`` and ``enums``; never ``study``,

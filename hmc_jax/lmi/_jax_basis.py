@@ -274,9 +274,3 @@ def gather_flat(st, data: LMIData, margin):
     F0 = _combine(dext, fp.idx0, fp.coef0) - margin * fp.eye
     return F0, _combine(dext, fp.idxz, fp.coefz), fp
 
-
-def dense_flat(values, fp: FlatPlan, N: int):
-    """The ``(N, T)`` basis from its values at ``fp.nz`` (zeros elsewhere)."""
-    T = len(fp.eye)
-    return jnp.zeros(N * T, values.dtype).at[np.asarray(fp.nz, dtype=np.int64)].set(
-        values).reshape(N, T)

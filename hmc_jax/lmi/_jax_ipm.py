@@ -467,12 +467,8 @@ def _jax_on_flat(F0, Fz, floats, flags, static):
                     done=None, converged=None, infeasible=None, warm=None, it=None, info=None,
                     snap_v=None, snap_Z=None, snap_ok=None)
     st = _state_of(floats + flags, like)
-    nu = barrier_parameter_of(groups)
+    nu = int(sum(g.F0.shape[0] * g.F0.shape[1] for g in groups))  # ν = Σ k
     return _flat_state(_run_jax(groups, st, static.cfg, nu, static.a_index))
-
-
-def barrier_parameter_of(groups) -> int:
-    return int(sum(g.F0.shape[0] * g.F0.shape[1] for g in groups))
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(4,))

@@ -54,7 +54,7 @@ from . import _jax_ipm as ipm
 from . import _kernel
 from ._jax_api import WarmStart, _dep_scale, _normalised_point, _rescale_dual
 from ._jax_linalg import cholesky, pd_verdict, spd_solve, tril_inverse
-from ._jax_problem import (BlockGroup, JaxProblem, affine_blocks, barrier_parameter, evaluate,
+from ._jax_problem import (JaxProblem, affine_blocks, barrier_parameter, evaluate,
                            structure, unpack, normalise)
 from ._scaling import X_FLOOR
 
@@ -289,20 +289,12 @@ class _Static(NamedTuple):
 
 def _jax_on_flat(F0, vals, v, S, Z, healthy, static):
     """:func:`_checked_jax` on the kernel's flat layout (the kernel's JVP reference)."""
-    groups, o = [], 0
-    N = v.shape[-1]
-    T = F0.shape[-1]
+    N, T = v.shape[-1], F0.shape[-1]
     Fz = jnp.zeros(N * T, vals.dtype).at[np.asarray(static.nz, np.int64)].set(vals).reshape(N, T)
-    for (s0, sz) in static.shapes:
-        n = int(np.prod(s0))
-        nb, k = s0[0], s0[-1]
-        F0g = F0[o:o + n].reshape(s0)
-        Fzg = jnp.moveaxis(Fz[:, o:o + n].reshape((N, nb, k, k)), 0, 1)
-        groups.append(BlockGroup(F0=F0g, Fz=Fzg))
-        o += n
+    groups = ipm._groups_of(F0, Fz, static.shapes)
     like = tuple(jnp.zeros(s0) for s0, _ in static.shapes)
     v, S, Z, ok, steps, piv, gap, rp2 = _checked_jax(
-        tuple(groups), v, _kernel.unflatten_blocks(S, like), _kernel.unflatten_blocks(Z, like),
+        groups, v, _kernel.unflatten_blocks(S, like), _kernel.unflatten_blocks(Z, like),
         healthy, static.count, static.a_index, static.config)
     return v, _kernel.flatten_blocks(S), _kernel.flatten_blocks(Z), ok, steps, piv, gap, rp2
 
