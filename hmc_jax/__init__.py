@@ -26,7 +26,8 @@ tests/test_layers.py checks it and this map against the tree.
     · ``_api`` ``robust_gain`` · ``_cvxpy`` the reference (DPP) · ``_result`` statuses
     and certificates · ``_jax_problem``, ``_jax_basis`` (the affine basis in closed
     form), ``_jax_linalg``, ``_jax_ipm``, ``_jax_batch``, ``_jax_api`` the JAX interior
-    point · ``_jax_track`` path following across steps
+    point · ``_jax_track`` path following across steps · ``_kernel`` the C++ CPU
+    kernel of both iterations through ``jax.ffi`` (built on first use)
 - ``loops``        the two closed loops and what they share
     ``settings`` study → radian settings of both loops · ``controller`` one channel's
     step (reference) · ``reference`` the single-run loop (Python, cvxpy) ·
