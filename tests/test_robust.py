@@ -466,3 +466,28 @@ def test_report_of_a_margin_folder(tmp_path):
     summ, page = _report(tmp_path / "m")
     assert summ["headline"]["margin_scale"] == 1.5
     assert "robustness margin 1.5" in page and page.count("data:image/png;base64,") == 1
+
+
+def test_default_population_is_one_cma_accepts(tmp_path, capsys):
+    """Issue 20's bad input: tests/data/mc_tiny.toml has chunk = 2, and the default
+    population min(chunk, 32) = 2 made cma stop the search after its first generation
+    ("population size 2 is too small ..."). The default is now at least
+    cmaes.MIN_POPSIZE (3, measured: cma refuses 2 with mirrored sampling off), a
+    --population below it is refused before anything runs, naming the smallest
+    allowed, and 3 is a population cma runs."""
+    from hmc_jax.robust import cmaes, search as search_mod
+    tiny = load(Path(__file__).parent / "data" / "mc_tiny.toml")
+    assert tiny.campaign.chunk == 2
+    assert search_mod.check_arguments(tiny, 16, None, None)[1] == cmaes.MIN_POPSIZE == 3
+    out = tmp_path / "s"
+    rc = main(["search", str(Path(__file__).parent / "data" / "mc_tiny.toml"), "--budget",
+               "16", "--population", "2", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "--population = 2" in err and "between 3 and" in err, err
+    assert not out.exists()
+    with pytest.raises(ValueError, match=">= 3"):
+        cmaes.minimize(lambda X, g: np.sum(X ** 2, axis=1), np.zeros(2), np.ones(2),
+                       budget=8, popsize=2, seed=0)
+    r = cmaes.minimize(lambda X, g: np.sum(X ** 2, axis=1), np.zeros(2), np.ones(2),
+                       budget=9, popsize=3, seed=0)
+    assert len(r.f) == 9

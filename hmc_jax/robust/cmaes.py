@@ -49,6 +49,10 @@ STOPPED = ("budget", "target")
 ``stop_below``. cma's own termination criteria never end a search; they restart it
 (``SearchResult.terminations``)."""
 
+#: The smallest population cma accepts here: with ``CMA_mirrors = 0`` it refuses 2
+#: ("population size 2 is too small"; measured with cma 4.6, dimensions 1 to 20).
+MIN_POPSIZE = 3
+
 
 @dataclass(frozen=True)
 class SearchResult:
@@ -85,7 +89,7 @@ def minimize(objective: Callable[[np.ndarray, int], np.ndarray], lower, upper, *
                 box, f of shape (popsize,); called once per generation
     lower, upper: (d,) finite bounds, lower < upper componentwise
     budget:     evaluations; the search runs budget // popsize whole generations
-    popsize:    points per generation (λ), at least 2
+    popsize:    points per generation (λ), at least :data:`MIN_POPSIZE`
     seed:       non-negative int; the same seed gives the same search bit for bit
     x0:         (d,) start inside the box; the box centre by default
     sigma0:     initial step size as a fraction of each box width, in (0, 1]
@@ -94,7 +98,8 @@ def minimize(objective: Callable[[np.ndarray, int], np.ndarray], lower, upper, *
     """
     lower, upper = _check_box(lower, upper)
     d = lower.size
-    popsize = _check_int("popsize", popsize, minimum=2)
+    popsize = _check_int("popsize", popsize, minimum=MIN_POPSIZE,
+                         why="cma refuses 2 with mirrored sampling off")
     budget = _check_int("budget", budget, minimum=popsize,
                         why="one generation is popsize evaluations")
     seed = _check_int("seed", seed, minimum=0)

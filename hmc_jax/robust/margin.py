@@ -30,6 +30,7 @@ from ..files import check_output_folder, write_json, write_text
 from ..study import load, loads, read_text
 from ..study.dispersion import largest_valid_scale
 from . import search as search_mod
+from .cmaes import MIN_POPSIZE
 from .space import Space
 
 MARGIN_FILE = "margin.json"
@@ -87,7 +88,7 @@ def check_arguments(study_path, scales, draws, budget, population, seed):
     if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
         raise CampaignError(f"--draws = {draws!r}: must be a positive integer")
     if population is None:  # the campaigns' batch, so one program serves both
-        population = max(min(study.campaign.chunk, draws, 64), 2)
+        population = max(min(study.campaign.chunk, draws, 64), MIN_POPSIZE)
     first = loads(texts[0])  # the scale changes no argument rule: one scale checks all
     search_mod.check_arguments(first, budget, population, seed)
     campaign_arguments(first, draws, None, seed, ())  # e.g. a Saltelli draw count

@@ -27,15 +27,19 @@ from ..campaign.sampling import unit_points
 from ..errors import CampaignError
 from ..study import load, read_text
 from . import cmaes, output
+from .cmaes import MIN_POPSIZE
 from .evaluate import Evaluator
 from .space import NORMAL_SEARCH_BOUND, Space
 
 
 def check_arguments(study, budget, population, seed) -> tuple[int, int, int]:
     """``(budget, population, seed)`` with defaults, or CampaignError naming the flag."""
-    pop = min(study.campaign.chunk, 32) if population is None else population
+    # the default: the campaign's batch (one program serves both), at least the smallest
+    # population CMA-ES accepts (a study with chunk = 2 used to stop after a generation)
+    pop = max(min(study.campaign.chunk, 32), MIN_POPSIZE) if population is None else population
     seed = study.campaign.seed if seed is None else seed
-    for flag, v, lo, hi in (("--population", pop, 2, 4096), ("--seed", seed, 0, 2 ** 32 - 1)):
+    for flag, v, lo, hi in (("--population", pop, MIN_POPSIZE, 4096),
+                            ("--seed", seed, 0, 2 ** 32 - 1)):
         if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
             raise CampaignError(f"{flag} = {v!r}: must be an integer between {lo} and {hi}")
     if isinstance(budget, bool) or not isinstance(budget, int) or budget < pop:
