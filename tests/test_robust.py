@@ -98,11 +98,25 @@ def _margin_by_hand(row, reqs) -> tuple[float, list[str]]:
 def _check_margin_columns(df: pd.DataFrame, study) -> None:
     reqs = requirements(study)
     assert np.array_equal(df["passed"].to_numpy(bool), df["margin"].to_numpy() >= 0)
+    # issue 20 item 1: one margin_<name> per requirement of the plant, right after
+    # margin_requirement, in table order, and no other
+    cols = list(df.columns)
+    at = cols.index("margin_requirement")
+    assert cols[at + 1:at + 1 + len(reqs)] == [f"margin_{r.name}" for r in reqs]
+    assert [c for c in cols if c.startswith("margin_")] == (
+        ["margin_requirement"] + [f"margin_{r.name}" for r in reqs])
     for _, row in df.iterrows():
         m, attaining = _margin_by_hand(row, reqs)
         assert row["margin"] == m, (row["draw"], row["margin"], m)  # exactly
         # the argmin; on a tie, the first in table order (np.argmin)
         assert row["margin_requirement"] == attaining[0], (row["draw"], attaining)
+        for r in reqs:  # each by hand: (bound − value)/bound, −inf if NaN or not ok
+            v = float(row[r.column])
+            own = (-math.inf if row["status"] != "ok" or math.isnan(v)
+                   else (r.bound - v) / r.bound)
+            assert row[f"margin_{r.name}"] == own, (row["draw"], r.name)
+        if row["status"] == "ok":
+            assert row["margin"] == min(row[f"margin_{r.name}"] for r in reqs)
 
 
 def test_margin_column_of_a_campaign_is_the_requirement_table(tiny_campaign):
@@ -491,3 +505,19 @@ def test_default_population_is_one_cma_accepts(tmp_path, capsys):
     r = cmaes.minimize(lambda X, g: np.sum(X ** 2, axis=1), np.zeros(2), np.ones(2),
                        budget=9, popsize=3, seed=0)
     assert len(r.f) == 9
+
+
+def test_an_older_folder_gets_the_per_requirement_margins_on_load(tiny_campaign, tmp_path):
+    """A draws table written before the per-requirement margins existed (the columns
+    dropped, the manifest's identity unchanged) gets them on load, equal to a fresh
+    campaign's (issue 20 item 1: "older folders get them on load, as margin does")."""
+    import shutil
+    out, df = tiny_campaign
+    old = tmp_path / "old"
+    shutil.copytree(out, old)
+    per = [c for c in df.columns if c.startswith("margin_") and c != "margin_requirement"]
+    assert len(per) == 10
+    pd.read_parquet(old / "draws.parquet").drop(columns=per).to_parquet(old / "draws.parquet")
+    loaded, study, _ = load_campaign(old)
+    for c in per:
+        assert np.array_equal(loaded[c].to_numpy(), df[c].to_numpy()), c

@@ -37,7 +37,7 @@ from ..errors import AnalysisError  # noqa: F401  (raised here; importable from 
 from ..models.channels import MODEL_PARAMS
 from ..campaign.folder import read_complete
 from ..study import Study
-from ..study.requirements import Requirement, margins, requirements
+from ..study.requirements import Requirement, margins, requirement_margins, requirements
 from .tables import check_metric_columns
 
 CONFIDENCE = 0.95
@@ -64,6 +64,9 @@ def load_campaign(folder: str | Path) -> tuple[pd.DataFrame, Study, dict]:
     check_metric_columns(df, study, f"draws table {str(Path(folder) / 'draws.parquet')!r}")
     if "margin" not in df.columns:  # a folder written before the margin column existed
         df["margin"], df["margin_requirement"] = margins(df, study)
+    for name, col in requirement_margins(df, study).items():
+        if name not in df.columns:  # ... or before the per-requirement ones
+            df[name] = col
     return df, study, manifest
 
 

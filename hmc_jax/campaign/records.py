@@ -18,7 +18,7 @@ from ..loops import engine
 from ..models.channels import MODEL_PARAMS, PARAM_NAMES, RATES, SURFACES, rates_of, surfaces_of
 from ..models.units import RAD
 from ..study import Study
-from ..study.requirements import claims, margins
+from ..study.requirements import claims, margins, requirement_margins
 
 #: ``status`` of a row of the draw table: the engine's draw statuses, and ``error`` for
 #: a chunk whose program raised (its exception text is in the ``error`` column).
@@ -76,11 +76,16 @@ def outcome_rows(out: engine.Outcome, study: Study, draws: np.ndarray) -> pd.Dat
 
 
 def with_margin(rows: pd.DataFrame, study: Study) -> pd.DataFrame:
-    """``rows`` with ``margin`` and ``margin_requirement`` after ``passed``
-    (:func:`hmc_jax.study.requirements.margins`; ``passed ⇔ margin ≥ 0``)."""
-    rows = rows.drop(columns=["margin", "margin_requirement"], errors="ignore")
+    """``rows`` with ``margin``, ``margin_requirement`` and one ``margin_<name>`` per
+    requirement of the study's plant after ``passed``
+    (:func:`hmc_jax.study.requirements.margins`, ``requirement_margins``; ``passed ⇔
+    margin ≥ 0``, ``margin`` = the smallest ``margin_<name>`` of an ``ok`` row)."""
+    per = requirement_margins(rows, study)
+    rows = rows.drop(columns=["margin", "margin_requirement", *per], errors="ignore")
     m, which = margins(rows, study)
     at = rows.columns.get_loc("passed") + 1 if "passed" in rows else len(rows.columns)
     rows.insert(at, "margin", m)
     rows.insert(at + 1, "margin_requirement", which)
+    for i, (name, col) in enumerate(per.items()):
+        rows.insert(at + 2 + i, name, col)
     return rows

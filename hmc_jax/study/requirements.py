@@ -157,6 +157,39 @@ NOT_OK_MARGIN = -math.inf
 STATUS_REQUIREMENT = "status"
 
 
+#: ``margin_<name>``: the per-requirement margin columns of every draw table.
+MARGIN_PREFIX = "margin_"
+
+
+def margin_column(name: str) -> str:
+    """The column of requirement ``name``'s margin (``margin_<name>``)."""
+    return MARGIN_PREFIX + name
+
+
+def _margin_matrix(rows, study: Study):
+    """``(ok (n,), m (n, R))``: per row and requirement of the study's plant,
+    ``(bound − value)/bound`` with −inf for a missing value (NaN), before the status."""
+    reqs = requirements(study)
+    for r in reqs:
+        if not r.bound > 0:
+            raise ValueError(f"requirement {r.name}: bound {r.bound!r} must be positive "
+                             "for a normalised margin")
+    n = len(rows)
+    ok = np.asarray(rows["status"] == "ok") if "status" in rows else np.ones(n, bool)
+    m = np.stack([(r.bound - np.asarray(rows[r.column], float)) / r.bound
+                  if r.column in rows else np.full(n, np.nan) for r in reqs], axis=1)
+    return reqs, ok, np.where(np.isnan(m), -np.inf, m)
+
+
+def requirement_margins(rows, study: Study) -> dict:
+    """``{margin_<name>: (n,) array}``: each requirement's own normalised margin
+    ``(bound − value)/bound`` (:func:`margins`), −inf for a missing value and for a row
+    whose status is not ``ok``; in requirement-table order. ``margin`` is their minimum."""
+    reqs, ok, m = _margin_matrix(rows, study)
+    return {margin_column(r.name): np.where(ok, m[:, i], NOT_OK_MARGIN)
+            for i, r in enumerate(reqs)}
+
+
 def margins(rows, study: Study) -> tuple:
     """The robustness margin of every row of a draw table, and what attains it.
 
@@ -170,21 +203,14 @@ def margins(rows, study: Study) -> tuple:
     so ``margin ≥ 0`` exactly when the draw meets every requirement (every bound is
     positive, and ``bound − value ≥ 0 ⇔ value ≤ bound`` holds in floating point too). A
     draw whose status is not ``ok``, or with a required metric missing (NaN), gets
-    :data:`NOT_OK_MARGIN` (−inf): it fails, below every finite failure.
+    :data:`NOT_OK_MARGIN` (−inf): it fails, below every finite failure. Each
+    requirement's own margin is :func:`requirement_margins`.
 
     ``rows``: a DataFrame with ``status`` and every requirement's column. Returns
     ``(margin (n,) float array, margin_requirement (n,) object array of names)``.
     """
-    reqs = requirements(study)
-    for r in reqs:
-        if not r.bound > 0:
-            raise ValueError(f"requirement {r.name}: bound {r.bound!r} must be positive "
-                             "for a normalised margin")
+    reqs, ok, m = _margin_matrix(rows, study)
     n = len(rows)
-    ok = np.asarray(rows["status"] == "ok") if "status" in rows else np.ones(n, bool)
-    m = np.stack([(r.bound - np.asarray(rows[r.column], float)) / r.bound
-                  if r.column in rows else np.full(n, np.nan) for r in reqs], axis=1)
-    m = np.where(np.isnan(m), -np.inf, m)
     which = np.argmin(m, axis=1)
     margin = m[np.arange(n), which]
     names = np.array([r.name for r in reqs], dtype=object)[which]
