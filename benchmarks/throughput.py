@@ -52,17 +52,12 @@ from hmc_jax.campaign import draws as dispersions  # noqa: E402
 from hmc_jax.loops import engine, reference as simulate, settings as assemble  # noqa: E402
 from hmc_jax.models import noise  # noqa: E402
 from hmc_jax.campaign.records import outcome_rows  # noqa: E402
-from hmc_jax.lmi import _cvxpy  # noqa: E402  (the reference's own compiled problem)
+from hmc_jax import lmi  # noqa: E402
+from hmc_jax.lmi import _cvxpy, _jax_track  # noqa: E402  (_cvxpy: the reference's problem)
 
 METRICS = ["alpha_err_deg", "phi_err_deg", "beta_max_deg", "max_abs_de_deg",
            "max_abs_da_deg", "max_abs_dr_deg", "max_abs_wx_deg_s", "max_abs_wy_deg_s",
            "max_abs_wz_deg_s"]
-
-
-def lmi_track_config():
-    """The tracking settings the engine uses (for the record of which step ran)."""
-    from hmc_jax.lmi import TrackConfig
-    return TrackConfig()
 
 
 def _short(st, steps):
@@ -194,8 +189,7 @@ def main(argv=None):
            "draw_steps_per_s_bare_cvxpy": rate_bare, "bare_cvxpy_solves": n_bare,
            "bare_cvxpy_ms_per_solve": 1e3 * t_bare / n_bare,
            "ratio_reference_bare": rate_ref / rate_bare}
-    from hmc_jax.lmi import _jax_track
-    res["tracking_kernel"] = _jax_track.use_kernel(lmi_track_config())
+    res["tracking_kernel"] = _jax_track.use_kernel(lmi.TrackConfig())  # the engine's default
     for resolve in modes:
         out, compile_s, run_s = _engine(st, batch, resolve)
         rows = outcome_rows(out, st, np.arange(D))

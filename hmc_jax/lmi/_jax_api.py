@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _jax_ipm
+from . import _jax_basis, _jax_ipm
 from ._jax_ipm import IPMConfig
 from ._jax_linalg import min_eig, pd_verdict, spd_solve
 from ._jax_problem import (
@@ -201,11 +201,26 @@ def _warm_point(st, prob: JaxProblem, warm: WarmStart, s, w):
     return jnp.where(ok, v, 0.0), ok
 
 
+def _dep_rows(groups):
+    """Per group (nb, k): the rows whose diagonal depends on ``v`` (``Q``, ``a``)."""
+    return [jnp.any(jnp.diagonal(g.Fz, axis1=-2, axis2=-1) != 0.0, axis=1) for g in groups]
+
+
+def _scales_of(dep, rho):
+    """The congruence scale ``t`` of a state-scale change ``ρ``: ``ρ`` on the rows of
+    ``dep``, ``1`` on the constant ones."""
+    return [jnp.where(d, rho, 1.0) for d in dep]
+
+
 def _dep_scale(groups, rho):
     """Per group the congruence scale ``t`` (nb, k) of a state-scale change ``ρ``: ``ρ`` on
     the rows whose diagonal depends on ``v``, ``1`` on the constant ones."""
-    return [jnp.where(jnp.any(jnp.diagonal(g.Fz, axis1=-2, axis2=-1) != 0.0, axis=1), rho, 1.0)
-            for g in groups]
+    return _scales_of(_dep_rows(groups), rho)
+
+
+def _rescale_dual_by(Z, ts, rho):
+    """``Z' = ρ² T⁻¹ Z T⁻¹`` with ``T = diag(t)`` per group (:func:`_rescale_dual`)."""
+    return tuple(rho**2 * Zi / (t[..., :, None] * t[..., None, :]) for Zi, t in zip(Z, ts))
 
 
 def _rescale_dual(groups, Z, rho):
@@ -217,8 +232,7 @@ def _rescale_dual(groups, Z, rho):
     by ``ρ²`` (``_scaling.py``, step 3). ``Z' = ρ² T⁻¹ Z T⁻¹`` then satisfies
     ``𝒜'*(Z') = 𝒜*(Z)`` and ``S'Z' ~ ρ² SZ``: dual feasibility and centrality carry over.
     """
-    return tuple(rho**2 * Zi / (t[..., :, None] * t[..., None, :])
-                 for Zi, t in zip(Z, _dep_scale(groups, rho)))
+    return _rescale_dual_by(Z, _dep_scale(groups, rho), rho)
 
 
 def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig()):
@@ -241,7 +255,7 @@ def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig())
     Z_ok = is_warm & jnp.all(jnp.stack([jnp.all(jnp.isfinite(Zi)) for Zi in Z0]))
     state = _jax_ipm.run(
         groups, _jax_ipm.init_state(groups, v0, is_warm, Z0, Z_ok, ic, st.a_index),
-        ic, nu, st.a_index)
+        ic, nu, st.a_index, plan=_jax_basis.flat_plan(st))
 
     v = state.v
     _, _, _, rel_p, _, rel_gap = _jax_ipm.residuals(groups, state, st.a_index)

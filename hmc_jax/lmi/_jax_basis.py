@@ -214,6 +214,7 @@ class FlatPlan(NamedTuple):
     nz_t: np.ndarray    # their t
     diag_of: np.ndarray  # (diagonal positions, c) entries of nz on each block diagonal
     #                      position (group order), padded with len(nz)
+    take: tuple         # per group (positions in nz, indices into that group's Fz raveled)
 
 
 def _pad_terms(idx, coef, terms, zero_slot):
@@ -259,9 +260,16 @@ def flat_plan(st) -> FlatPlan:
     diag_of = np.full((len(dpos), width), len(nz), dtype=np.int64)
     for i, r in enumerate(rows):
         diag_of[i, :len(r)] = r
+    take, off = [], 0
+    for (nb, k, _), _ in shapes:
+        kk = k * k
+        pos = np.flatnonzero((nz_t >= off) & (nz_t < off + nb * kk))
+        b, rc = np.divmod(nz_t[pos] - off, kk)
+        take.append((pos, (b * N + nz_j[pos]) * kk + rc))  # (nb, N, k, k) raveled
+        off += nb * kk
     return FlatPlan(np.concatenate(i0, axis=1), np.concatenate(c0, axis=1), iz[:, nz], cz[:, nz],
                     np.concatenate(eye), tuple(diag), tuple(shapes), tuple(sizes),
-                    tuple(int(e) for e in nz), nz_j, nz_t, diag_of)
+                    tuple(int(e) for e in nz), nz_j, nz_t, diag_of, tuple(take))
 
 
 def gather_flat(st, data: LMIData, margin):
@@ -274,3 +282,11 @@ def gather_flat(st, data: LMIData, margin):
     F0 = _combine(dext, fp.idx0, fp.coef0) - margin * fp.eye
     return F0, _combine(dext, fp.idxz, fp.coefz), fp
 
+
+def values_from_groups(groups, fp: FlatPlan):
+    """The basis values at ``fp.nz`` read from dense ``BlockGroup``s (what the solve has
+    already built): a gather of the nonzeros, no dense relayout."""
+    vals = jnp.zeros(len(fp.nz), groups[0].Fz.dtype)
+    for g, (pos, idx) in zip(groups, fp.take):
+        vals = vals.at[pos].set(g.Fz.reshape(-1)[idx])
+    return vals

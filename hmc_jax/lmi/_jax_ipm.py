@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _kernel
+from . import _jax_basis, _kernel
 
 from ._jax_linalg import cholesky, is_pd, min_eig, pd_verdict, tril_inverse
 
@@ -404,11 +404,13 @@ def step(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int) -> IPMStat
     )
 
 
-def run(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int) -> IPMState:
+def run(groups, st: IPMState, cfg: IPMConfig, nu: int, a_index: int, plan=None) -> IPMState:
     """The iteration loop: a bounded ``lax.while_loop`` or a ``lax.fori_loop``; with
-    ``loop="while"`` in the CPU kernel where ``cfg.kernel`` says so."""
-    if cfg.loop == "while" and _kernel.use(cfg.kernel, "IPMConfig.kernel"):
-        return _run_ffi(groups, st, cfg, a_index)
+    ``loop="while"`` in the CPU kernel where ``cfg.kernel`` says so (``plan``: the
+    structure's ``_jax_basis.FlatPlan``, the kernel's layout of ``groups``; without
+    it, the JAX loop)."""
+    if plan is not None and cfg.loop == "while" and _kernel.use(cfg.kernel, "IPMConfig.kernel"):
+        return _run_ffi(groups, st, cfg, a_index, plan)
     return _run_jax(groups, st, cfg, nu, a_index)
 
 
@@ -417,22 +419,9 @@ class _Static(NamedTuple):
 
     shapes: Any  # per group (F0.shape, Fz.shape)
     sizes: tuple
+    nz: tuple  # the basis' structural nonzeros j·T + t (``_jax_basis.FlatPlan``)
     a_index: int
     cfg: IPMConfig
-
-
-def _groups_of(F0, Fz, shapes):
-    """The kernel's flat layout → ``BlockGroup``s (the reference's layout)."""
-    from ._jax_problem import BlockGroup
-    groups, o = [], 0
-    N = Fz.shape[0]
-    for s0, _ in shapes:
-        n = int(np.prod(s0))
-        nb, k = s0[0], s0[-1]
-        groups.append(BlockGroup(F0=F0[o:o + n].reshape(s0),
-                                 Fz=jnp.moveaxis(Fz[:, o:o + n].reshape((N, nb, k, k)), 0, 1)))
-        o += n
-    return tuple(groups)
 
 
 def _flat_state(st: IPMState):
@@ -441,38 +430,37 @@ def _flat_state(st: IPMState):
             st.converged, st.infeasible, st.warm, st.it, st.snap_ok)
 
 
-def _state_of(flat, like: IPMState) -> IPMState:
-    u = lambda x: _kernel.unflatten_blocks(x, like.S)  # noqa: E731
+def _state_of(flat, shapes) -> IPMState:
+    like = tuple(jnp.zeros(s0) for s0, _ in shapes)
+    u = lambda x: _kernel.unflatten_blocks(x, like)  # noqa: E731
     v, S, Z, info, snap_v, snap_Z, done, conv, inf, warm, it, snap_ok = flat
     return IPMState(v=v, S=u(S), Z=u(Z), done=done, converged=conv, infeasible=inf,
                     warm=warm, it=it, info=info, snap_v=snap_v, snap_Z=u(snap_Z),
                     snap_ok=snap_ok)
 
 
-def _run_ffi(groups, st: IPMState, cfg: IPMConfig, a_index: int) -> IPMState:
-    """:func:`_run_jax` (``loop="while"``) in the CPU kernel, on flattened blocks."""
-    F0, Fz, sizes = _kernel.flatten_groups(groups)
-    static = _Static(tuple((g.F0.shape, g.Fz.shape) for g in groups), tuple(sizes),
-                     a_index, cfg)
+def _run_ffi(groups, st: IPMState, cfg: IPMConfig, a_index: int, plan) -> IPMState:
+    """:func:`_run_jax` (``loop="while"``) in the CPU kernel: flat F0 and blocks, the
+    basis as its values at the plan's structural nonzeros."""
+    F0 = _kernel.flatten_blocks(tuple(g.F0 for g in groups))
+    vals = _jax_basis.values_from_groups(groups, plan)
+    static = _Static(plan.shapes, plan.sizes, plan.nz, a_index, cfg)
     flat = _flat_state(st)
     floats, flags = flat[:6], tuple(jnp.asarray(x) for x in flat[6:])
-    out = _ffi_run(F0, Fz, floats, flags, static)
-    return _state_of(out, st)
+    return _state_of(_ffi_run(F0, vals, floats, flags, static), plan.shapes)
 
 
-def _jax_on_flat(F0, Fz, floats, flags, static):
+def _jax_on_flat(F0, vals, floats, flags, static):
     """:func:`_run_jax` on the kernel's layout (the kernel's JVP reference)."""
-    groups = _groups_of(F0, Fz, static.shapes)
-    like = IPMState(v=floats[0], S=tuple(jnp.zeros(s0) for s0, _ in static.shapes), Z=None,
-                    done=None, converged=None, infeasible=None, warm=None, it=None, info=None,
-                    snap_v=None, snap_Z=None, snap_ok=None)
-    st = _state_of(floats + flags, like)
+    Fz = _kernel.dense_basis(vals, static.nz, floats[0].shape[-1], F0.shape[-1])
+    groups = _kernel.groups_of_flat(F0, Fz, static.shapes)
+    st = _state_of(floats + flags, static.shapes)
     nu = int(sum(g.F0.shape[0] * g.F0.shape[1] for g in groups))  # ν = Σ k
     return _flat_state(_run_jax(groups, st, static.cfg, nu, static.a_index))
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(4,))
-def _ffi_run(F0, Fz, floats, flags, static):
+def _ffi_run(F0, vals, floats, flags, static):
     _kernel.require()  # builds and registers the target before any lowering
     cfg = static.cfg
     i32 = jnp.int32
@@ -480,8 +468,10 @@ def _ffi_run(F0, Fz, floats, flags, static):
         jax.ShapeDtypeStruct(x.shape, i32) for x in flags)
     budget = cfg.cold_iter if cfg.cold_iter > 0 else cfg.max_iter
     res = jax.ffi.ffi_call(_kernel.IPM_TARGET, out, vmap_method="broadcast_all")(
-        F0, Fz, *floats, *(x.astype(i32) for x in flags),
-        sizes=np.asarray(static.sizes, np.int64), max_iter=np.int64(cfg.max_iter),
+        F0, vals, *floats, *(x.astype(i32) for x in flags),
+        sizes=np.asarray(static.sizes, np.int64),
+        nz_j=np.asarray(static.nz, np.int64) // F0.shape[-1],
+        nz_t=np.asarray(static.nz, np.int64) % F0.shape[-1], max_iter=np.int64(cfg.max_iter),
         budget=np.int64(budget), a_index=np.int64(static.a_index),
         bisect=np.int64(cfg.bisect), bisect_pred=np.int64(cfg.bisect_pred),
         gap_tol=np.float64(cfg.gap_tol), feas_tol=np.float64(cfg.feas_tol),

@@ -52,7 +52,8 @@ import numpy as np
 from . import _jax_basis
 from . import _jax_ipm as ipm
 from . import _kernel
-from ._jax_api import WarmStart, _dep_scale, _normalised_point, _rescale_dual
+from ._jax_api import (WarmStart, _dep_rows, _normalised_point, _rescale_dual_by,
+                       _scales_of)
 from ._jax_linalg import cholesky, pd_verdict, spd_solve, tril_inverse
 from ._jax_problem import (JaxProblem, affine_blocks, barrier_parameter, evaluate,
                            structure, unpack, normalise)
@@ -131,12 +132,11 @@ class TrackResult(NamedTuple):
 def _rescaled(groups, S, Z, rho):
     """``S``, ``Z`` stored at scale ``s_old`` in the coordinates of ``s_new``
     (``ρ = s_old/s_new``): ``S' = T S T``, ``Z' = ρ² T⁻¹ Z T⁻¹`` (module docstring)."""
-    S = tuple(t[..., :, None] * Si * t[..., None, :] for Si, t in zip(S, _dep_scale(groups, rho)))
-    return S, _rescale_dual(groups, Z, rho)
+    return _rescaled_dep(_dep_rows(groups), S, Z, rho)
 
 
 def _dep_flat(vals, fp):
-    """``_jax_api._dep_scale``'s test on the flat basis: per group (nb, k), whether the
+    """``_jax_api._dep_rows`` on the flat basis: per group (nb, k), whether the
     diagonal entry depends on ``v`` (some basis value there is nonzero)."""
     nzv = jnp.concatenate([vals != 0.0, jnp.zeros(1, bool)])
     flags = jnp.any(nzv[fp.diag_of], axis=1)
@@ -159,11 +159,10 @@ def _kernel_iterate(F0f, vals, fp, v, S, Z, healthy, count, a_index, config):
 
 def _rescaled_dep(dep, S, Z, rho):
     """:func:`_rescaled` with the rows whose diagonal depends on ``v`` given (per group
-    (nb, k) booleans: ``_jax_api._dep_scale``'s test, on the flat basis)."""
-    ts = [jnp.where(d, rho, 1.0) for d in dep]
+    (nb, k) booleans: ``_jax_api._dep_rows``, from dense groups or the flat basis)."""
+    ts = _scales_of(dep, rho)
     S = tuple(t[..., :, None] * Si * t[..., None, :] for Si, t in zip(S, ts))
-    Z = tuple(rho**2 * Zi / (t[..., :, None] * t[..., None, :]) for Zi, t in zip(Z, ts))
-    return S, Z
+    return S, _rescale_dual_by(Z, ts, rho)
 
 
 def _x0(st, problem, X):
@@ -289,9 +288,8 @@ class _Static(NamedTuple):
 
 def _jax_on_flat(F0, vals, v, S, Z, healthy, static):
     """:func:`_checked_jax` on the kernel's flat layout (the kernel's JVP reference)."""
-    N, T = v.shape[-1], F0.shape[-1]
-    Fz = jnp.zeros(N * T, vals.dtype).at[np.asarray(static.nz, np.int64)].set(vals).reshape(N, T)
-    groups = ipm._groups_of(F0, Fz, static.shapes)
+    Fz = _kernel.dense_basis(vals, static.nz, v.shape[-1], F0.shape[-1])
+    groups = _kernel.groups_of_flat(F0, Fz, static.shapes)
     like = tuple(jnp.zeros(s0) for s0, _ in static.shapes)
     v, S, Z, ok, steps, piv, gap, rp2 = _checked_jax(
         groups, v, _kernel.unflatten_blocks(S, like), _kernel.unflatten_blocks(Z, like),

@@ -130,17 +130,25 @@ def unavailable_reason() -> str | None:
 # ------------------------------------------------------------------------------ layout
 
 
-def flatten_groups(groups):
-    """``(F0 (T,), Fz (N, T), sizes)``: every LMI block flattened and concatenated.
+def dense_basis(vals, nz, N: int, T: int):
+    """The ``(N, T)`` basis from its values at the flat positions ``nz`` (``j·T + t``)."""
+    return jnp.zeros(N * T, vals.dtype).at[np.asarray(nz, np.int64)].set(vals).reshape(N, T)
 
-    ``groups``: per-instance ``BlockGroup``s (``F0`` (nb, k, k), ``Fz`` (nb, N, k, k));
-    ``T = Σ k²`` over the blocks of every group, ``sizes`` the blocks' ``k`` in order.
-    """
-    N = groups[0].Fz.shape[1]
-    F0 = jnp.concatenate([g.F0.reshape(-1) for g in groups])
-    Fz = jnp.concatenate([jnp.moveaxis(g.Fz, 1, 0).reshape(N, -1) for g in groups], axis=1)
-    sizes = tuple(int(g.F0.shape[-1]) for g in groups for _ in range(g.F0.shape[0]))
-    return F0, Fz, sizes
+
+def groups_of_flat(F0, Fz, shapes):
+    """The kernel's flat layout (``F0`` (T,), ``Fz`` (N, T)) → the reference's
+    ``BlockGroup``s (``shapes``: per group ``((nb, k, k), (nb, N, k, k))``)."""
+    from .._jax_problem import BlockGroup
+
+    groups, o = [], 0
+    N = Fz.shape[0]
+    for s0, _ in shapes:
+        n = int(np.prod(s0))
+        nb, k = s0[0], s0[-1]
+        groups.append(BlockGroup(F0=F0[o:o + n].reshape(s0),
+                                 Fz=jnp.moveaxis(Fz[:, o:o + n].reshape((N, nb, k, k)), 0, 1)))
+        o += n
+    return tuple(groups)
 
 
 def flatten_blocks(X):

@@ -2,7 +2,10 @@
 // iterations (HmcTrackNewton) and the solve's predictor-corrector loop (HmcIpmRun). The
 // instances (every leading axis of the operands) are split over XLA's intra-op pool.
 #include <condition_variable>
+#include <initializer_list>
 #include <mutex>
+#include <string>
+#include <utility>
 
 #include "track_newton.h"
 #include "xla/ffi/api/ffi.h"
@@ -41,19 +44,50 @@ void parallel(ffi::ThreadPool& pool, int64_t batch, int64_t threads, const F& wo
   cv.wait(g, [&] { return pending == 0; });
 }
 
-// The block layout from the sizes attribute, and the decision vector's length.
-ffi::Error layout(ffi::Span<const int64_t> sizes, int64_t n, Layout* lay) {
+// What both kernels decode from a call: the block layout (the sizes attribute and the
+// decision vector's length), the basis pattern (nz_j, nz_t) and the batch.
+struct Call {
+  Layout lay;
+  Pattern pat;
+  int64_t batch = 0, nnz = 0;
+};
+
+ffi::Error decode(const char* who, ffi::Span<const int64_t> sizes, ffi::Span<const int64_t> nz_j,
+                  ffi::Span<const int64_t> nz_t, const ffi::Buffer<ffi::F64>& v, int64_t a_index,
+                  Call* call) {
+  auto bad = [&](const char* what) {
+    return ffi::Error::InvalidArgument(std::string(who) + ": " + what);
+  };
+  Layout& lay = call->lay;
   for (int64_t k : sizes) {
-    if (k < 1 || k > kMaxK)
-      return ffi::Error::InvalidArgument("hmc kernel: a block size outside 1..16");
-    lay->k.push_back(static_cast<int>(k));
-    lay->off.push_back(lay->T);
-    lay->T += static_cast<int>(k * k);
-    lay->nu += static_cast<int>(k);
+    if (k < 1 || k > kMaxK) return bad("a block size outside 1..16");
+    lay.k.push_back(static_cast<int>(k));
+    lay.off.push_back(lay.T);
+    lay.T += static_cast<int>(k * k);
+    lay.nu += static_cast<int>(k);
   }
-  if (n < 1 || n > kMaxN)
-    return ffi::Error::InvalidArgument("hmc kernel: decision vector length outside 1..32");
-  lay->N = static_cast<int>(n);
+  const auto vd = v.dimensions();
+  const int64_t n = vd.size() ? vd.back() : 0;
+  if (n < 1 || n > kMaxN) return bad("decision vector length outside 1..32");
+  lay.N = static_cast<int>(n);
+  if (a_index < 0 || a_index >= lay.N) return bad("a_index outside the decision vector");
+  if (nz_t.size() != nz_j.size()) return bad("nz_j and nz_t differ in length");
+  for (size_t e = 0; e < nz_j.size(); ++e)
+    if (nz_j[e] < 0 || nz_j[e] >= lay.N || nz_t[e] < 0 || nz_t[e] >= lay.T)
+      return bad("a basis entry outside (N, T)");
+  call->nnz = static_cast<int64_t>(nz_j.size());
+  call->pat = make_pattern(lay, nz_j.begin(), nz_t.begin(), call->nnz);
+  call->batch = static_cast<int64_t>(v.element_count()) / lay.N;
+  return ffi::Error::Success();
+}
+
+// Every operand holds `per` values per instance of the batch.
+ffi::Error check_sizes(const char* who, int64_t batch,
+                       std::initializer_list<std::pair<size_t, int64_t>> operands) {
+  for (const auto& [count, per] : operands)
+    if (static_cast<int64_t>(count) != batch * per)
+      return ffi::Error::InvalidArgument(std::string(who) +
+                                         ": operand sizes do not match the blocks");
   return ffi::Error::Success();
 }
 
@@ -68,24 +102,17 @@ ffi::Error TrackNewtonImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F64> F0,
                            ffi::ResultBuffer<ffi::F64> Z, ffi::ResultBuffer<ffi::S32> ok,
                            ffi::ResultBuffer<ffi::F64> steps, ffi::ResultBuffer<ffi::S32> pivots,
                            ffi::ResultBuffer<ffi::F64> gap, ffi::ResultBuffer<ffi::F64> rp2) {
-  Layout lay;
-  const auto vd = v_in.dimensions();
-  if (auto err = layout(sizes, vd.size() ? vd.back() : 0, &lay); err.failure()) return err;
-  if (a_index < 0 || a_index >= lay.N)
-    return ffi::Error::InvalidArgument("track_newton: a_index outside the decision vector");
-  const int64_t batch = static_cast<int64_t>(v_in.element_count()) / lay.N;
-  if (static_cast<int64_t>(S_in.element_count()) != batch * lay.T ||
-      static_cast<int64_t>(Z_in.element_count()) != batch * lay.T ||
-      static_cast<int64_t>(F0.element_count()) != batch * lay.T ||
-      static_cast<int64_t>(Fz.element_count()) != batch * static_cast<int64_t>(nz_j.size()) ||
-      nz_t.size() != nz_j.size() ||
-      static_cast<int64_t>(ok_in.element_count()) != batch)
-    return ffi::Error::InvalidArgument("track_newton: operand sizes do not match the blocks");
-  for (size_t e = 0; e < nz_j.size(); ++e)
-    if (nz_j[e] < 0 || nz_j[e] >= lay.N || nz_t[e] < 0 || nz_t[e] >= lay.T)
-      return ffi::Error::InvalidArgument("track_newton: a basis entry outside (N, T)");
-  const Pattern pat = make_pattern(lay, nz_j.begin(), nz_t.begin(),
-                                   static_cast<int64_t>(nz_j.size()));
+  Call call;
+  if (auto err = decode("track_newton", sizes, nz_j, nz_t, v_in, a_index, &call); err.failure())
+    return err;
+  const Layout& lay = call.lay;
+  const int64_t batch = call.batch;
+  if (auto err = check_sizes("track_newton", batch,
+                             {{S_in.element_count(), lay.T}, {Z_in.element_count(), lay.T},
+                              {F0.element_count(), lay.T}, {Fz.element_count(), call.nnz},
+                              {ok_in.element_count(), 1}});
+      err.failure())
+    return err;
   if (batch == 0) return ffi::Error::Success();
   const Settings cfg{static_cast<int>(count), static_cast<int>(a_index),
                      static_cast<int>(bisect), gap_target, step_frac, margin};
@@ -93,9 +120,8 @@ ffi::Error TrackNewtonImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F64> F0,
                     steps->typed_data(), gap->typed_data(), rp2->typed_data(),
                     ok->typed_data(),    pivots->typed_data()};
   auto work = [&](int64_t lo, int64_t hi) {
-    run_range(lay, cfg, lo, hi, F0.typed_data(), pat, Fz.typed_data(),
-              static_cast<int64_t>(nz_j.size()), v_in.typed_data(),
-              S_in.typed_data(), Z_in.typed_data(), ok_in.typed_data(), out);
+    run_range(lay, cfg, lo, hi, F0.typed_data(), call.pat, Fz.typed_data(), call.nnz,
+              v_in.typed_data(), S_in.typed_data(), Z_in.typed_data(), ok_in.typed_data(), out);
   };
   parallel(pool, batch, threads, work);
   return ffi::Error::Success();
@@ -108,6 +134,7 @@ ffi::Error IpmRunImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F64> F0, ffi::Buffe
                       ffi::Buffer<ffi::S32> converged, ffi::Buffer<ffi::S32> infeasible,
                       ffi::Buffer<ffi::S32> warm, ffi::Buffer<ffi::S32> it,
                       ffi::Buffer<ffi::S32> snap_ok, ffi::Span<const int64_t> sizes,
+                      ffi::Span<const int64_t> nz_j, ffi::Span<const int64_t> nz_t,
                       int64_t max_iter, int64_t budget, int64_t a_index, int64_t bisect,
                       int64_t bisect_pred, double gap_tol, double feas_tol, double dual_tol,
                       double inf_tol, double step_frac, double warm_gap, int64_t threads,
@@ -117,20 +144,21 @@ ffi::Error IpmRunImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F64> F0, ffi::Buffe
                       ffi::ResultBuffer<ffi::S32> done_o, ffi::ResultBuffer<ffi::S32> conv_o,
                       ffi::ResultBuffer<ffi::S32> inf_o, ffi::ResultBuffer<ffi::S32> warm_o,
                       ffi::ResultBuffer<ffi::S32> it_o, ffi::ResultBuffer<ffi::S32> snap_ok_o) {
-  Layout lay;
-  const auto vd = v.dimensions();
-  if (auto err = layout(sizes, vd.size() ? vd.back() : 0, &lay); err.failure()) return err;
-  if (a_index < 0 || a_index >= lay.N)
-    return ffi::Error::InvalidArgument("ipm_run: a_index outside the decision vector");
-  const int64_t batch = static_cast<int64_t>(v.element_count()) / lay.N;
-  if (static_cast<int64_t>(S.element_count()) != batch * lay.T ||
-      static_cast<int64_t>(Z.element_count()) != batch * lay.T ||
-      static_cast<int64_t>(snap_Z.element_count()) != batch * lay.T ||
-      static_cast<int64_t>(F0.element_count()) != batch * lay.T ||
-      static_cast<int64_t>(Fz.element_count()) != batch * lay.N * lay.T ||
-      static_cast<int64_t>(info.element_count()) != batch * 3 ||
-      static_cast<int64_t>(done.element_count()) != batch)
-    return ffi::Error::InvalidArgument("ipm_run: operand sizes do not match the blocks");
+  Call call;
+  if (auto err = decode("ipm_run", sizes, nz_j, nz_t, v, a_index, &call); err.failure())
+    return err;
+  const Layout& lay = call.lay;
+  const int64_t batch = call.batch;
+  if (auto err = check_sizes("ipm_run", batch,
+                             {{S.element_count(), lay.T}, {Z.element_count(), lay.T},
+                              {snap_Z.element_count(), lay.T}, {F0.element_count(), lay.T},
+                              {Fz.element_count(), call.nnz}, {info.element_count(), 3},
+                              {snap_v.element_count(), lay.N}, {done.element_count(), 1},
+                              {converged.element_count(), 1}, {infeasible.element_count(), 1},
+                              {warm.element_count(), 1}, {it.element_count(), 1},
+                              {snap_ok.element_count(), 1}});
+      err.failure())
+    return err;
   if (batch == 0) return ffi::Error::Success();
   const IPMSettings cfg{static_cast<int>(max_iter), static_cast<int>(budget),
                         static_cast<int>(a_index), static_cast<int>(bisect),
@@ -147,7 +175,8 @@ ffi::Error IpmRunImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F64> F0, ffi::Buffe
                   conv_o->typed_data(), inf_o->typed_data(), warm_o->typed_data(),
                   it_o->typed_data(), snap_ok_o->typed_data()};
   parallel(pool, batch, threads, [&](int64_t lo, int64_t hi) {
-    ipm_run_range(lay, cfg, lo, hi, F0.typed_data(), Fz.typed_data(), in, out);
+    ipm_run_range(lay, cfg, lo, hi, F0.typed_data(), call.pat, Fz.typed_data(), call.nnz, in,
+                  out);
   });
   return ffi::Error::Success();
 }
@@ -200,6 +229,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(HmcIpmRun, IpmRunImpl,
                                   .Arg<ffi::Buffer<ffi::S32>>()  // it
                                   .Arg<ffi::Buffer<ffi::S32>>()  // snap_ok
                                   .Attr<ffi::Span<const int64_t>>("sizes")
+                                  .Attr<ffi::Span<const int64_t>>("nz_j")
+                                  .Attr<ffi::Span<const int64_t>>("nz_t")
                                   .Attr<int64_t>("max_iter")
                                   .Attr<int64_t>("budget")
                                   .Attr<int64_t>("a_index")

@@ -12,7 +12,9 @@
 // eight instances is skipped, and L⁻¹F_ij is formed from its nonzero entries only.
 //
 // Layout per instance (row-major; every k×k block flattened, the blocks of all LMI
-// groups concatenated, T = Σ k²): F0 (T), Fz (N, T), v (N), S (T), Z (T), ok (int32).
+// groups concatenated, T = Σ k²): F0 (T), the basis as its values at the structural
+// nonzeros (nnz; their (j, t) positions are attributes, the same for every instance),
+// v (N), S (T), Z (T), flags as int32.
 #pragma once
 #include <algorithm>
 #include <cmath>
@@ -201,8 +203,8 @@ inline V max_step(const Layout& lay, const V* Li, const V* dX, double frac, int 
   return nmin(splat(1.0), frac * select(ok_hi, hi0, lo));
 }
 
-// A nonzero of the basis: F_j's entry (r, c) of block b (offset t in T), nonzero in
-// some lane; its value per lane is Work::fz[e].
+// A nonzero of the basis: F_j's entry (r, c) of block b (offset t in T), nonzero for
+// some data; its value per lane is Work::fz[e].
 struct Entry {
   int j, b, r, c, t;
 };
@@ -210,50 +212,15 @@ struct Entry {
 // Work arrays of one group of lanes.
 struct Work {
   std::vector<V> F, Rp, LS, LiS, Sinv, LZ, LiZ, U, W, dS, dZ, D, tmp, tmp2, fz, Dm, SD;
-  std::vector<Entry> nz;   // the basis' nonzeros, by block then j (block order)
-  std::vector<char> zero;  // (N × blocks): F_j zero on block b in every lane
-  std::vector<int> where;  // T → block
-  explicit Work(const Layout& lay)
+  std::vector<Entry> nz;   // the basis' nonzeros, by block then j (Pattern::nz)
+  std::vector<char> zero;  // (N × blocks): F_j structurally zero on block b
+  // the pattern is the call's: copied in once per range of instances, not per lane group
+  Work(const Layout& lay, const std::vector<Entry>& entries, const std::vector<char>& zeros)
       : F(lay.T), Rp(lay.T), LS(lay.T), LiS(lay.T), Sinv(lay.T), LZ(lay.T), LiZ(lay.T),
         U(lay.N * kMaxK * kMaxK), W(lay.N * kMaxK * kMaxK), dS(lay.T), dZ(lay.T), D(lay.T),
-        tmp(lay.T), tmp2(lay.T), Dm(lay.T), SD(lay.T), zero(lay.N * lay.k.size()),
-        where(lay.T) {
-    for (size_t b = 0; b < lay.k.size(); ++b)
-      for (int x = 0; x < lay.k[b] * lay.k[b]; ++x) where[lay.off[b] + x] = static_cast<int>(b);
-  }
+        tmp(lay.T), tmp2(lay.T), fz(entries.size()), Dm(lay.T), SD(lay.T), nz(entries),
+        zero(zeros) {}
 };
-
-// The nonzeros of Fz (N, T) of instances lo..lo+7 (the last repeated past hi), as
-// entries sorted by (block, j) and their lane vectors.
-inline void gather_basis(const Layout& lay, const double* Fz, int64_t lo, int64_t hi, Work& w) {
-  const int N = lay.N, T = lay.T, nb = static_cast<int>(lay.k.size());
-  const int64_t n = static_cast<int64_t>(N) * T;
-  const double* src[kLanes];
-  for (int u = 0; u < kLanes; ++u) src[u] = Fz + std::min(lo + u, hi - 1) * n;
-  w.nz.clear();
-  w.fz.clear();
-  std::fill(w.zero.begin(), w.zero.end(), 1);
-  std::vector<Entry> tmp;
-  std::vector<V> val;
-  for (int j = 0; j < N; ++j)
-    for (int t = 0; t < T; ++t) {
-      V x;
-      for (int u = 0; u < kLanes; ++u) x[u] = src[u][j * T + t];
-      if (!any(x != 0.0)) continue;
-      const int b = w.where[t], k = lay.k[b], rc = t - lay.off[b];
-      tmp.push_back({j, b, rc / k, rc % k, t});
-      val.push_back(x);
-      w.zero[j * nb + b] = 0;
-    }
-  // stable order by block (then j, then position): each block's entries contiguous
-  std::vector<int> idx(tmp.size());
-  for (size_t e = 0; e < idx.size(); ++e) idx[e] = static_cast<int>(e);
-  std::stable_sort(idx.begin(), idx.end(), [&](int a, int c) { return tmp[a].b < tmp[c].b; });
-  for (int e : idx) {
-    w.nz.push_back(tmp[e]);
-    w.fz.push_back(val[e]);
-  }
-}
 
 // The basis given as its structural nonzeros: per entry e its j and flat position t
 // (static, the same for every instance) and, per instance, the values Fz (nnz). The
@@ -293,9 +260,6 @@ inline Pattern make_pattern(const Layout& lay, const int64_t* js, const int64_t*
 // The values of instances lo..lo+7 (the last repeated past hi) in the pattern's order.
 inline void gather_values(const Pattern& p, const double* vals, int64_t nnz, int64_t lo,
                           int64_t hi, Work& w) {
-  w.nz = p.nz;
-  w.zero = p.zero;
-  w.fz.resize(p.nz.size());
   const double* src[kLanes];
   for (int u = 0; u < kLanes; ++u) src[u] = vals + std::min(lo + u, hi - 1) * nnz;
   for (size_t e = 0; e < p.nz.size(); ++e) {
@@ -659,7 +623,7 @@ inline void run_range(const Layout& lay, const Settings& cfg, int64_t lo, int64_
                       const double* F0, const Pattern& pat, const double* Fz, int64_t nnz,
                       const double* v_in, const double* S_in, const double* Z_in,
                       const int32_t* ok_in, const Outputs& out) {
-  Work w(lay);
+  Work w(lay, pat.nz, pat.zero);
   const int N = lay.N, T = lay.T;
   std::vector<V> f0(T), v(N), S(T), Z(T);
   for (int64_t i0 = lo; i0 < hi; i0 += kLanes) {
@@ -700,8 +664,9 @@ struct IPMIO {  // per instance: doubles v (N), S, Z, snap_Z (T), info (3), snap
 };
 
 inline void ipm_run_range(const Layout& lay, const IPMSettings& cfg, int64_t lo, int64_t hi,
-                          const double* F0, const double* Fz, const IPMIO& in, const IPMIO& out) {
-  Work w(lay);
+                          const double* F0, const Pattern& pat, const double* Fz, int64_t nnz,
+                          const IPMIO& in, const IPMIO& out) {
+  Work w(lay, pat.nz, pat.zero);
   const int N = lay.N, T = lay.T;
   std::vector<V> f0(T);
   IPMLanes st(lay), nx(lay);
@@ -712,7 +677,7 @@ inline void ipm_run_range(const Layout& lay, const IPMSettings& cfg, int64_t lo,
   };
   for (int64_t i0 = lo; i0 < hi; i0 += kLanes) {
     gather(F0, i0, hi, T, f0.data());
-    gather_basis(lay, Fz, i0, hi, w);
+    gather_values(pat, Fz, nnz, i0, hi, w);
     gather(in.v, i0, hi, N, st.v.data());
     gather(in.S, i0, hi, T, st.S.data());
     gather(in.Z, i0, hi, T, st.Z.data());
