@@ -144,26 +144,87 @@ def _margin(v) -> str:
     return "-inf" if v is None else f"{v:.4g}"
 
 
+def _read_study(path):
+    """``(text, study)`` of a study file, read once for the command."""
+    from .study import loads, read_text
+    text = read_text(path)
+    return text, loads(text, str(path))
+
+
+def _resumable(what: str, out: Path, quiet: bool) -> None:
+    """The interrupt line of a command whose folder resumes (search, rare)."""
+    from .robust.output import stored_count
+    interrupt.set_message(
+        lambda signum: f"{stored_count(out) if out.is_dir() else 0} simulations are stored "
+                       f"in {str(out)!r}; the same command resumes the {what}: "
+                       f"{_command()}", after_progress_bar=not quiet)
+
+
+def _command() -> str:
+    from .campaign.folder import command_line
+    return command_line()
+
+
 def _cmd_search(args) -> int:
     import json as _json
 
+    if args.each_requirement:
+        return _cmd_search_each(args)
     from .robust.search import run_search
-    interrupt.set_message(lambda signum: "the search was not written (a search does not "
-                                         "resume; rerun the command)",
-                          after_progress_bar=not args.quiet)
-    out = run_search(args.study, args.out, budget=args.budget, population=args.population,
+    text, study = _read_study(args.study)
+    out = Path(args.out) if args.out is not None else Path("runs") / (
+        f"{study.study.name}-search" + (f"-{args.requirement}" if args.requirement else ""))
+    _resumable("search", out, args.quiet)
+    out = run_search(args.study, out, budget=args.budget, population=args.population,
                      seed=args.seed, stop_at_failure=args.stop_at_failure,
-                     baseline=not args.no_baseline, progress=not args.quiet)
+                     baseline=not args.no_baseline, progress=not args.quiet,
+                     objective=args.objective, requirement=args.requirement,
+                     study=study, text=text)
     m = _json.loads((out / "manifest.json").read_text())
     s, b = m["search"], m["baseline"]
+    obj = s.get("objective", "margin")
     print(f"{out}: {s['evaluations']} simulations in {s['generations']} generations "
-          f"({s['stopped']}); worst margin {_margin(s['best']['margin'])} "
-          f"({s['best']['requirement']}) at draw {s['best']['draw']}; "
-          f"{s['failures']} failing" + (f"; plain Monte Carlo with as many simulations: worst "
-                                        f"margin {_margin(b['best']['margin'])}, {b['failures']} "
-                                        "failing" if b else "")
+          f"({s['stopped']}); worst {obj} {_margin(s['best'].get('objective', s['best']['margin']))}"
+          f" (margin {_margin(s['best']['margin'])}, {s['best']['requirement']}) at draw "
+          f"{s['best']['draw']}; {s['failures']} failing"
+          + (f"; plain Monte Carlo with as many simulations: worst {obj} "
+             f"{_margin(b['best'].get('objective', b['best']['margin']))}, {b['failures']} "
+             "failing" if b else "")
           + f"; replay the worst: hmc-jax replay {out} --draw {s['best']['draw']}",
           file=sys.stderr)
+    return 0
+
+
+def _cmd_search_each(args) -> int:
+    import json as _json
+
+    from .robust.worst import WORST_FILE, run_each
+    for flag, v in (("--requirement", args.requirement), ("--objective", args.objective)):
+        if v is not None:
+            raise CampaignError(f"--each-requirement and {flag} {v!r}: give one of them "
+                                "(--each-requirement searches every requirement's own margin)")
+    for flag, v in (("--stop-at-failure", args.stop_at_failure),
+                    ("--no-baseline", args.no_baseline)):
+        if v:
+            raise CampaignError(f"--each-requirement and {flag}: not offered together "
+                                "(each requirement's search spends its budget; the Monte "
+                                "Carlo campaign is the baseline)")
+    interrupt.set_message(lambda signum: "finished requirements and stored batches are kept; "
+                                         f"the same command resumes: {_command()}",
+                          after_progress_bar=not args.quiet)
+    out = run_each(args.study, args.out, budget=args.budget, population=args.population,
+                   seed=args.seed, progress=not args.quiet)
+    res = _json.loads((out / WORST_FILE).read_text())
+    for r in res["requirements"]:
+        how = ("plant-independent" + (f" ({r['decided_by']['text']})" if r["decided_by"]
+                                      else "") if r["plant_independent"] else
+               f"search {_margin(r['search']['margin'])}")
+        w = r["search"] if r["worst_from"] == "search" else r["monte_carlo"]
+        print(f"  {r['requirement']:16s} worst margin {_margin(r['worst_margin'])} "
+              f"({'holds' if r['holds'] else 'BROKEN'}; MC {_margin(r['monte_carlo']['margin'])}"
+              f", {how}): {w['replay']}", file=sys.stderr)
+    print(f"{out}: {res['simulations']} simulations ({res['budget_per_requirement']} per "
+          f"requirement searched and for the campaign); hmc-jax report {out}", file=sys.stderr)
     return 0
 
 
@@ -171,11 +232,12 @@ def _cmd_rare(args) -> int:
     import json as _json
 
     from .robust.rare import run_rare
-    interrupt.set_message(lambda signum: "the subset simulation was not written (it does "
-                                         "not resume; rerun the command)",
-                          after_progress_bar=not args.quiet)
-    out = run_rare(args.study, args.out, target_cov=args.target_cov, per_level=args.per_level,
-                   p0=args.p0, budget=args.budget, seed=args.seed, progress=not args.quiet)
+    text, study = _read_study(args.study)
+    out = Path(args.out) if args.out is not None else Path("runs") / f"{study.study.name}-rare"
+    _resumable("subset simulation", out, args.quiet)
+    out = run_rare(args.study, out, target_cov=args.target_cov, per_level=args.per_level,
+                   p0=args.p0, budget=args.budget, seed=args.seed, progress=not args.quiet,
+                   study=study, text=text)
     r = _json.loads((out / "manifest.json").read_text())["rare"]
     p, ci = r["probability"], r["interval"]
     fmt = lambda v: "n/a" if v is None else f"{v:.3g}"  # noqa: E731
@@ -252,9 +314,19 @@ def main(argv=None) -> int:
                         "margin)")
     se.add_argument("study", help="study TOML file with random [dispersions]")
     se.add_argument("--budget", type=int, required=True, help="simulations (whole "
-                    "generations of --population)")
+                    "generations of --population); with --each-requirement, per requirement "
+                    "searched and for the Monte Carlo campaign")
+    se.add_argument("--requirement", default=None, help="minimise this requirement's own "
+                    "margin (margin_NAME) instead of the draw margin")
+    se.add_argument("--each-requirement", action="store_true", help="a Monte Carlo campaign, "
+                    "then one search per requirement the dispersions move, into DIR/<name>; "
+                    "DIR/worst-cases.json: the worst case per requirement (default DIR "
+                    "runs/<study name>-worst)")
+    se.add_argument("--objective", default=None, help="margin (default: the smallest "
+                    "requirement margin) or soft (the same sign, ranks by every requirement: "
+                    "requirements.soft_margin)")
     se.add_argument("--population", type=int, default=None, help="CMA-ES population = "
-                    "engine batch (default: min(campaign.chunk, 32))")
+                    "engine batch (default: min(campaign.chunk, 32), at least 3)")
     se.add_argument("--seed", type=int, default=None, help="default: the study's campaign seed")
     se.add_argument("--stop-at-failure", action="store_true", help="stop after the first "
                     "generation holding a failure")

@@ -272,7 +272,9 @@ def test_search_folder_rows_and_worst_case(search_folder):
     df, study, man = load_campaign(search_folder)
     s, b = man["search"], man["baseline"]
     assert man["identity"]["kind"] == "search"
-    assert len(df) == s["evaluations"] == 100 == man["identity"]["draws"]
+    assert len(df) == s["evaluations"] == 100 == man["identity"]["budget"]
+    assert "draws" not in man["identity"]  # known only at the end: not identity
+    assert np.array_equal(df["objective"].to_numpy(), df["margin"].to_numpy())
     assert np.array_equal(df["draw"].to_numpy(), np.arange(100))
     assert np.array_equal(np.bincount(df["generation"]), [POP, POP])
     base = pd.read_parquet(search_folder / "baseline.parquet")

@@ -20,6 +20,9 @@ import pandas as pd  # noqa: E402
 
 from ..study.requirements import requirements  # noqa: E402
 
+#: the summary of ``hmc-jax search --each-requirement`` (:mod:`hmc_jax.robust.worst`)
+WORST_FILE = "worst-cases.json"
+
 #: the share-of-bound axis of the requirement figure (log): values beyond are drawn at its ends
 SHARE_RANGE = (1e-3, 1e2)
 
@@ -164,3 +167,85 @@ def fig_margin_scale(rows: list[dict]) -> tuple[str, str]:
            "the worst margin the search found and the worst of the Monte Carlo draws "
            "(negative = a requirement broken; −inf, a draw not ok, drawn at the bottom).")
     return png_base64(fig), cap
+
+
+def fig_margin_scale_requirements(rows: list[dict]) -> tuple[str, str] | None:
+    """Each requirement's worst own margin (Monte Carlo and search together) against the
+    dispersion scale, one line per requirement. None for a margin folder written before
+    the per-requirement figures (its rows have no ``requirements``)."""
+    if not rows or "requirements" not in rows[0]:
+        return None
+    s = np.array([r["scale"] for r in rows])
+    names = list(rows[0]["requirements"])
+    W = np.array([[np.nan if r["requirements"][n]["worst_margin"] is None
+                   else r["requirements"][n]["worst_margin"] for n in names] for r in rows],
+                 float)
+    W = np.where(np.isnan(W), -np.inf, W)
+    floor = _floor(W)
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    styles = ["o-", "s-", "^-", "D-", "v-", "o--", "s--", "^--", "D--", "v--", "o:", "s:"]
+    for j, n in enumerate(names):
+        ax.plot(s, np.maximum(W[:, j], floor), styles[j % len(styles)], label=n, ms=4)
+    ax.axhline(0.0, color="r", ls="--", lw=1)
+    ax.set_xlabel("dispersion scale")
+    ax.set_ylabel("worst margin of the requirement")
+    ax.legend(fontsize=7, ncol=2, loc="lower left")
+    fig.tight_layout()
+    cap = ("Each requirement's worst own margin ((bound − value)/bound, the lowest over the "
+           "scale's Monte Carlo draws and its search's evaluations) against the dispersion "
+           "scale: negative = broken at that scale; a flat line is a requirement the "
+           "dispersions do not move; −inf (a draw not ok) is drawn at the bottom.")
+    return png_base64(fig), cap
+
+
+def fig_worst_cases(result: dict) -> tuple[str, str]:
+    """Each requirement's worst own margin found by its search and by the Monte Carlo
+    campaign (``hmc-jax search --each-requirement``), side by side."""
+    rows = result["requirements"]
+    mc = np.array([r["monte_carlo"]["margin"] for r in rows], float)
+    se = np.array([np.nan if r["search"] is None else r["search"]["margin"] for r in rows],
+                  float)
+    floor = _floor(mc, se[np.isfinite(se) | np.isinf(se)])
+    y = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(9, 0.42 * len(rows) + 1.4))
+    ax.barh(y - 0.2, np.maximum(mc, floor), 0.4, color="C0", label="Monte Carlo campaign")
+    ax.barh(y + 0.2, np.where(np.isnan(se), 0.0, np.maximum(se, floor)), 0.4, color="C1",
+            label="search of the requirement's own margin")
+    for i, r in enumerate(rows):
+        if r["plant_independent"]:
+            ax.text(0.01, y[i] + 0.2, "plant-independent: not searched", fontsize=7,
+                    va="center")
+    ax.axvline(0.0, color="r", ls="--", lw=1)
+    ax.set_yticks(y, [r["requirement"] for r in rows], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("worst margin found ((bound − value)/bound; negative = broken)")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    cap = ("Each requirement's worst own margin: by the Monte Carlo campaign (blue) and by "
+           "a CMA-ES search of that margin alone (orange), with the same number of "
+           f"simulations ({result['budget_per_requirement']}); a requirement no draw moves "
+           "is plant-independent and not searched. −inf (a draw not ok) is drawn at the "
+           "left end.")
+    return png_base64(fig), cap
+
+
+def worst_table(result: dict) -> pd.DataFrame:
+    """The report's table of ``worst-cases.json`` (``hmc-jax search --each-requirement``,
+    :mod:`hmc_jax.robust.worst`): one row per requirement, its worst case and the replay
+    command of the row that attains it."""
+    out = []
+    for r in result["requirements"]:
+        s, m = r["search"], r["monte_carlo"]
+        w = s if r["worst_from"] == "search" else m
+        out.append({
+            "requirement": r["requirement"], "definition": r["definition"],
+            "plant-independent": ("yes: " + r["decided_by"]["text"]) if r["plant_independent"]
+            and r["decided_by"] else ("yes" if r["plant_independent"] else "no"),
+            "search worst value": s["value"] if s else None,
+            "search margin": s["margin"] if s else None,
+            "MC worst value": m["value"], "MC margin": m["margin"],
+            "worst margin": r["worst_margin"], "holds": r["holds"],
+            "coefficients at the worst": ", ".join(f"{k} = {v:.4g}"
+                                                   for k, v in w["coefficients"].items()),
+            "replay": w["replay"]})
+    return pd.DataFrame(out)

@@ -274,12 +274,18 @@ def lock(out: Path, command: str):
 
 
 @contextlib.contextmanager
-def open_campaign(out: Path, ident: dict, study_text: str, command: str):
+def open_campaign(out: Path, ident: dict, study_text: str, command: str,
+                  flags: dict | None = None, what: str = "campaign"):
     """Open ``out`` for writing the campaign ``ident``: yields ``(manifest or None, done)``.
 
     Holds the lock for the block, removes stale temporaries, refuses a folder of another
     campaign or of other files, checks the chunk files present, and writes the manifest
     and the study for a fresh campaign, in that order, before yielding.
+
+    A search or subset simulation (:mod:`hmc_jax.robust.output`) opens its folder here
+    too: ``what`` names it in the refusals, ``flags`` maps its identity keys to the
+    command-line flags that set them; its identity has no ``draws`` (how many rows it
+    writes is known only at its end), so its chunk files are checked without that bound.
     """
     out = Path(out)
     check_output_folder(out, "--out")
@@ -296,8 +302,8 @@ def open_campaign(out: Path, ident: dict, study_text: str, command: str):
                 _refuse_foreign(out)
                 done: set[int] = set()
             else:
-                _check_identity(out, old["identity"], ident)
-                done = done_draws(out, ident["draws"], ident["chunk"])
+                _check_identity(out, old["identity"], ident, flags, what)
+                done = done_draws(out, ident.get("draws"), ident["chunk"])
             if old is None:
                 write_json(out / MANIFEST, {"identity": ident, "status": "created",
                                             "created": time.strftime("%Y-%m-%dT%H:%M:%S")})
@@ -321,15 +327,17 @@ def _refuse_foreign(out: Path) -> None:
                             "choose a new or empty folder")
 
 
-def _check_identity(out: Path, old: dict, ident: dict) -> None:
-    diff = {k: (old.get(k), v) for k, v in ident.items() if old.get(k) != v}
+def _check_identity(out: Path, old: dict, ident: dict, flags: dict | None = None,
+                    what: str = "campaign") -> None:
+    keys = list(ident) + [k for k in old if k not in ident]
+    diff = {k: (old.get(k), ident.get(k)) for k in keys if old.get(k) != ident.get(k)}
     if diff:
-        flags = {"draws": "--draws", "seed": "--seed", "chunk": "--chunk"}
-        what = "; ".join(f"{flags.get(k, k)}: folder has {a!r}, this run {b!r}"
-                         for k, (a, b) in diff.items())
-        raise CampaignError(f"--out {str(out)!r} holds a different campaign ({what}); "
+        flags = flags or {"draws": "--draws", "seed": "--seed", "chunk": "--chunk"}
+        named = "; ".join(f"{flags.get(k, k)}: folder has {a!r}, this run {b!r}"
+                          for k, (a, b) in diff.items())
+        raise CampaignError(f"--out {str(out)!r} holds a different {what} ({named}); "
                             "nothing was overwritten (to resume it, repeat its command: "
-                            "same study, --draws, --seed and --chunk)")
+                            f"same study and {', '.join(f for f in dict.fromkeys(flags.values()) if f.startswith('--'))})")
 
 
 def _remove_if_only_lock(out: Path) -> None:

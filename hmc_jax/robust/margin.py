@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import math
 import re
+
+import numpy as np
 from pathlib import Path
 
 from ..analysis.statistics import clopper_pearson
@@ -29,6 +31,7 @@ from ..errors import CampaignError, StudyError
 from ..files import check_output_folder, write_json, write_text
 from ..study import load, loads, read_text
 from ..study.dispersion import largest_valid_scale
+from ..study.requirements import margin_column, requirement_margins, requirements
 from . import search as search_mod
 from .cmaes import MIN_POPSIZE
 from .space import Space
@@ -123,14 +126,13 @@ def run_margin(study_path, out=None, *, scales="1,1.5,2,3,4", draws=None, budget
         if not spath.exists() or spath.read_text(encoding="utf-8") != text:
             write_text(spath, text)
         run_campaign(spath, sub / "mc", draws=draws, seed=seed, progress=progress)
-        man = folder.read_manifest(sub / "search") if (sub / "search").is_dir() else None
-        if not (man and man.get("status") == "complete"
-                and man["identity"]["study_sha256"] == folder.study_digest(loads(text))
-                and man["search"]["budget"] == budget):
-            search_mod.run_search(spath, sub / "search", budget=budget, population=population,
-                                  seed=seed, baseline=False, progress=progress)
-            man = folder.read_manifest(sub / "search")
+        # a finished search with this identity is returned as it is; an interrupted one
+        # resumes (the search folder protocol, hmc_jax.robust.output)
+        search_mod.run_search(spath, sub / "search", budget=budget, population=population,
+                              seed=seed, baseline=False, progress=progress)
+        man = folder.read_manifest(sub / "search")
         mc = folder.read_parquet(sub / "mc" / folder.TABLE)
+        found = folder.read_parquet(sub / "search" / folder.TABLE)
         k, n = int(mc["passed"].sum()), len(mc)
         lo, hi = clopper_pearson(k, n)
         best = man["search"]["best"]
@@ -144,13 +146,48 @@ def run_margin(study_path, out=None, *, scales="1,1.5,2,3,4", draws=None, budget
                      "search_worst_requirement": best["requirement"],
                      "search_failures": man["search"]["failures"],
                      "failure_found": bool(k < n or man["search"]["failures"] > 0),
-                     "folder": sub.name})
+                     "folder": sub.name,
+                     "requirements": per_requirement(mc, found, loads(text))})
     limit = largest_valid_scale(study)
     headline = summarize(rows, limit)
     write_json(out / MARGIN_FILE, {"study": study.study.name, "study_file": str(study_path),
                                    "draws": draws, "budget": budget, "scales": rows,
+                                   "per_requirement": requirement_scales(rows),
                                    "largest_valid_scale": limit,
                                    "headline": headline, "command": folder.command_line()})
+    return out
+
+
+def per_requirement(mc, found, study) -> dict:
+    """``{name: {mc_worst_margin, search_worst_margin, worst_margin, holds}}`` at one
+    scale: each requirement's lowest own margin (``margin_<name>``,
+    :func:`hmc_jax.study.requirements.requirement_margins`) over the campaign's draws and
+    over the search's evaluations (the search minimises the draw margin, so its rows are
+    where it looked, not a search of each requirement: ``hmc-jax search
+    --each-requirement`` is that), and whether it held in both (every value ≥ 0)."""
+    a, b = requirement_margins(mc, study), requirement_margins(found, study)
+    out = {}
+    for r in requirements(study):
+        c = margin_column(r.name)
+        lo_mc, lo_se = float(np.min(a[c])), float(np.min(b[c]))
+        out[r.name] = {"mc_worst_margin": lo_mc, "search_worst_margin": lo_se,
+                       "worst_margin": min(lo_mc, lo_se), "holds": bool(min(lo_mc, lo_se) >= 0)}
+    return out
+
+
+def requirement_scales(rows: list[dict]) -> list[dict]:
+    """Per requirement, the largest tested scale at which it holds (Monte Carlo and
+    search) below the first scale at which it fails, as :func:`summarize` does for the
+    draw margin; ``bounded`` false: it held at every tested scale (a lower bound)."""
+    out = []
+    for name in rows[0]["requirements"]:
+        fails = [r["scale"] for r in rows if not r["requirements"][name]["holds"]]
+        first = fails[0] if fails else None
+        held = [r["scale"] for r in rows if first is None or r["scale"] < first]
+        out.append({"requirement": name, "holds_up_to_scale": held[-1] if held else None,
+                    "first_failing_scale": first, "bounded": first is not None,
+                    "worst_margin_at_largest_scale":
+                        rows[-1]["requirements"][name]["worst_margin"]})
     return out
 
 

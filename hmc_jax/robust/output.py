@@ -1,73 +1,94 @@
-"""The folder of a search or subset simulation: a campaign folder, written whole at the end.
+"""The folder of a search or subset simulation: the campaign's folder protocol, resumable.
 
 Layout (the campaign folder's, :mod:`hmc_jax.campaign.folder`, so ``report``, ``replay``
 and ``compare`` read it)::
 
-    DIR/manifest.json   identity (kind "search" or "rare", study hash, seed, draws =
-                        rows, ...), status "complete", the method's results
+    DIR/manifest.json   identity (kind "search" or "rare", study hash, seed, batch size
+                        ``chunk`` and every argument that changes the rows) written
+                        FIRST; status "created", then "complete" with the method's results
     DIR/study.toml      the study as given
+    DIR/.lock           the lock (flock) and its holder
+    DIR/chunks/draws-A-B.parquet            every engine batch, as it finishes
+    DIR/chunks-baseline/draws-A-B.parquet   a search's Monte Carlo baseline batches
     DIR/draws.parquet   one row per evaluation, in evaluation order (draw = index)
     DIR/baseline.parquet   a search's plain Monte Carlo baseline (same budget, same seed)
 
-The folder appears whole when the method ends (:func:`hmc_jax.files.replace_folder`);
-an interrupted search or subset simulation leaves nothing (it does not resume).
+The unit of resumption is one engine batch (a search's generation, one Markov-chain
+step of subset simulation or a slice of its level 0). The algorithms are deterministic
+given their seed and the values they are told, so a rerun of the same command runs
+them again from the start and *reads* each batch already stored instead of flying it
+(:class:`hmc_jax.robust.evaluate.Evaluator`, which checks that a stored batch holds
+the very points asked for): killed at any moment, the rerun ends with the rows of an
+uninterrupted run, bitwise. The promises are the campaign folder's: identity first,
+one writer (the lock), every file whole (temporaries of dead writers removed on
+opening), another study or other arguments refused with the differences named and
+nothing written.
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
 from ..campaign import folder
 from ..errors import HmcError
-from ..files import check_replaceable, replace_folder, write_json, write_parquet, write_text
+from ..files import remove_stale_temporaries, write_json, write_parquet
 
-#: what a search or subset-simulation folder holds (an earlier one may be replaced)
-FILES = (folder.MANIFEST, folder.STUDY, folder.TABLE, "baseline.parquet", folder.LOCK)
-
-
-#: sub-folders other commands write into such a folder (replaced with it)
-OWNED_FOLDERS = ("report", "replay", "compare")
+#: batch files of the method's own evaluations, and of a search's Monte Carlo baseline
+CHUNKS, BASELINE_CHUNKS = folder.CHUNKS, "chunks-baseline"
+KINDS = ("search", "rare")
 
 
-def check_out(out: str | Path) -> Path:
-    """``--out`` if a search/rare folder may be written there (HmcError otherwise): a new
-    folder, or an earlier search/rare folder with its reports and replays."""
+def identity(kind: str, study, seed: int, chunk: int, **arguments) -> dict:
+    """What makes two searches (or subset simulations) the same one, row for row: the
+    campaign identity without its draw count (the rows a method writes are known only
+    at its end) plus every argument the rows depend on."""
+    ident = folder.identity(study, 0, seed, kind, study.lmi.resolve, chunk)
+    del ident["draws"]
+    return {**ident, "kind": kind, **arguments}
+
+
+def stored_count(out: Path) -> int:
+    """Simulations stored in the folder's batch files (names only, cheap)."""
+    k = folder.done_count(out)
+    for f in sorted((Path(out) / BASELINE_CHUNKS).glob("draws-*.parquet")):
+        a, b = f.name[len("draws-"):-len(".parquet")].split("-")
+        k += int(b) - int(a) + 1
+    return k
+
+
+@contextlib.contextmanager
+def open_folder(out: Path, ident: dict, study_text: str, flags: dict):
+    """Open ``out`` for the search or subset simulation ``ident`` (the campaign folder
+    protocol, :func:`hmc_jax.campaign.folder.open_campaign`); yields the manifest found
+    (None for a new folder). A folder of another kind is refused before anything."""
     out = Path(out)
-    if out.is_dir() and (out / folder.MANIFEST).is_file():
-        kind = (folder.read_manifest(out) or {}).get("identity", {}).get("kind")
-        if kind not in ("search", "rare"):
-            raise HmcError(f"--out {str(out)!r}: holds a campaign (kind {kind or 'campaign'!r}),"
-                           " not a search or subset simulation; give a new folder")
-    if out.is_dir():
-        other = sorted(p.name for p in out.iterdir()
-                       if (p.name not in OWNED_FOLDERS if p.is_dir() else p.name not in FILES))
-        if other:
-            raise HmcError(f"--out {str(out)!r}: the folder holds {', '.join(other[:5])}, "
-                           "which this command does not write and would be replaced whole; "
-                           "give a new folder or an earlier search/rare folder")
-        return out
-    return check_replaceable(out, "--out", FILES)  # a file, or nothing yet
+    kind = ident["kind"]
+    if (out / folder.MANIFEST).is_file():
+        found = (folder.read_manifest(out) or {}).get("identity", {}).get("kind", "campaign")
+        if found != kind:
+            raise HmcError(f"--out {str(out)!r}: holds a {found} folder, not a {kind} one; "
+                           "give a new folder")
+    what = {"search": "search", "rare": "subset simulation"}[kind]
+    with folder.open_campaign(out, ident, study_text, folder.command_line(), flags=flags,
+                              what=what) as (old, _):
+        if (out / BASELINE_CHUNKS).is_dir():
+            remove_stale_temporaries(out / BASELINE_CHUNKS)
+        yield old
 
 
-def identity(kind: str, study, rows: int, seed: int, chunk: int) -> dict:
-    """The identity of a search or subset simulation folder (``sampler`` = kind)."""
-    ident = folder.identity(study, rows, seed, kind, study.lmi.resolve, chunk)
-    ident["kind"] = kind
-    return ident
+def finish(out: Path, manifest: dict, tables: dict) -> Path:
+    """The tables (each whole), then the manifest with status complete: the order that
+    lets a kill between them leave a folder the same command finishes."""
+    for name, df in tables.items():
+        write_parquet(Path(out) / name, df)
+    write_json(Path(out) / folder.MANIFEST, {
+        **manifest, "status": "complete", "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "versions": folder.versions(), "git_revision": folder.git_revision(),
+        "command": folder.command_line()})
+    return Path(out)
 
 
-def write(out: Path, study_text: str, manifest: dict, tables: dict) -> Path:
-    """Write the folder whole: manifest (status complete), study, the tables."""
-    manifest = {**manifest, "status": "complete",
-                "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                "versions": folder.versions(), "git_revision": folder.git_revision(),
-                "command": folder.command_line()}
-
-    def fill(tmp: Path):
-        write_text(tmp / folder.STUDY, study_text)
-        for name, df in tables.items():
-            write_parquet(tmp / name, df)
-        write_json(tmp / folder.MANIFEST, manifest)
-
-    replace_folder(out, fill)
-    return out
+def complete(old: dict | None) -> bool:
+    """Whether the manifest found on opening is of a finished run (nothing to do)."""
+    return bool(old) and old.get("status") == "complete"

@@ -8,7 +8,9 @@ standard normal space of the dispersions (:mod:`hmc_jax.robust.space`); every ch
 step is one batch of the engine (``p0 · N`` flights). Independent runs (seeds
 ``seed, seed + 1, …``) are added until the pooled estimate's coefficient of variation
 is at most ``--target-cov`` or the budget is spent (:func:`hmc_jax.robust.subset.combine`);
-the manifest says which. Every evaluation is a row of ``draws.parquet`` (its
+the manifest says which. The folder is written as the runs go
+(:mod:`hmc_jax.robust.output`: one file per chain-step batch); killed, the same command
+resumes, to the same rows. Every evaluation is a row of ``draws.parquet`` (its
 parameters, standard normal coordinates ``z_NAME``, metrics, margin, ``run``,
 ``level``, ``chain``), the failing ones are those with ``passed`` false.
 
@@ -27,12 +29,16 @@ import numpy as np
 import pandas as pd
 
 from ..errors import CampaignError
-from ..study import load, read_text
+from ..study import Study, loads, read_text
 from . import output, subset
 from .evaluate import Evaluator
 from .space import Space
 
 DEFAULT_PER_LEVEL, DEFAULT_P0, DEFAULT_BUDGET = 500, 0.1, 100_000
+#: the flags that set each identity key, for the message refusing another run's folder
+FLAGS = {"seed": "--seed", "chunk": "--per-level × --p0", "budget": "--budget",
+         "per_level": "--per-level", "p0": "--p0", "target_cov": "--target-cov",
+         "max_levels": "max_levels", "study_sha256": "the study", "study_name": "the study"}
 
 
 def check_arguments(study, target_cov, per_level, p0, budget, seed):
@@ -68,22 +74,35 @@ def _level_dict(lv) -> dict:
 
 def run_rare(study_path, out=None, *, target_cov: float = 0.2, per_level: int | None = None,
              p0: float | None = None, budget: int | None = None, seed: int | None = None,
-             max_levels: int = 20, progress: bool = True) -> Path:
-    """Estimate p_f and write the folder (default ``runs/<name>-rare``); returns it."""
+             max_levels: int = 20, progress: bool = True, study: Study | None = None,
+             text: str | None = None) -> Path:
+    """Estimate p_f and write (or resume) the folder (default ``runs/<name>-rare``);
+    returns it. ``study``/``text``: the study already read, else read once."""
     study_path = Path(study_path)
-    study = load(study_path)
-    text = read_text(study_path)
+    if study is None:
+        text = read_text(study_path)
+        study = loads(text, str(study_path))
     space = Space.of(study)
     target_cov, n, p0, budget, seed = check_arguments(study, target_cov, per_level, p0,
                                                       budget, seed)
-    out = output.check_out(Path(out) if out is not None
-                           else Path("runs") / f"{study.study.name}-rare")
+    out = Path(out) if out is not None else Path("runs") / f"{study.study.name}-rare"
     chains = int(round(n * p0))
+    ident = output.identity("rare", study, seed, chains, budget=budget, per_level=n, p0=p0,
+                            target_cov=target_cov, max_levels=max_levels)
+    with output.open_folder(out, ident, text, FLAGS) as old:
+        if output.complete(old):
+            return out
+        return _rare(out, study, study_path, space, ident, target_cov, n, p0, budget, seed,
+                     chains, max_levels, progress)
+
+
+def _rare(out, study, study_path, space, ident, target_cov, n, p0, budget, seed, chains,
+          max_levels, progress) -> Path:
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(unit="sim", file=sys.stderr, desc=f"{study.study.name} subset simulation")
-    ev = Evaluator(study, seed, chains, progress=bar)
+    ev = Evaluator(study, seed, chains, progress=bar, store=out / output.CHUNKS)
     t0 = time.perf_counter()
     runs, frames = [], []
     while True:
@@ -125,19 +144,18 @@ def run_rare(study_path, out=None, *, target_cov: float = 0.2, per_level: int | 
     done = [r for r in runs if r.converged]
     p, cov, ci = subset.combine(done) if done else (math.nan, math.inf, (math.nan, math.nan))
     manifest = {
-        "identity": output.identity("rare", study, len(rows), seed, chains),
+        "identity": ident,
         "study_file": str(study_path),
         "rare": {"method": "subset simulation (Au & Beck 2001), modified Metropolis",
                  "probability": p, "cov": cov, "interval": list(ci), "confidence": 0.95,
                  "target_cov": target_cov, "reached_target": bool(cov <= target_cov),
                  "per_level": n, "p0": p0, "budget": budget, "evaluations": len(rows),
                  "failing": int((~rows["passed"]).sum()), "space": list(space.names),
-                 "seconds": time.perf_counter() - t0,
+                 "seconds": time.perf_counter() - t0, "simulated": ev.flown,
                  "runs": [{"seed": seed + k, "probability": r.probability, "cov": r.cov,
                            "interval": list(r.interval), "evaluations": r.evaluations,
                            "converged": r.converged, "stopped": r.stopped,
                            "levels": [_level_dict(lv) for lv in r.levels]}
                           for k, r in enumerate(runs)]},
     }
-    output.write(out, text, manifest, {"draws.parquet": rows})
-    return out
+    return output.finish(out, manifest, {"draws.parquet": rows})

@@ -217,3 +217,34 @@ def margins(rows, study: Study) -> tuple:
     margin = np.where(ok, margin, NOT_OK_MARGIN)
     names = np.where(ok, names, STATUS_REQUIREMENT)
     return margin, names
+
+
+#: The exponent p of :func:`soft_margin` (its temperature is 1/p).
+SOFT_MARGIN_P = 1.0
+
+
+def soft_margin(rows, study: Study, p: float = SOFT_MARGIN_P) -> np.ndarray:
+    """A margin that ranks where the minimum ties on a plateau, with the same sign.
+
+    With m_r the per-requirement margins of a row (:func:`requirement_margins`)::
+
+        soft = min_r m_r                        if some m_r < 0 (a requirement fails)
+        soft = (Σ_r m_r^(−p))^(−1/p)           if every m_r ≥ 0 (0 when some m_r = 0)
+
+    so ``soft < 0`` exactly when ``margin < 0`` (the pass/fail meaning is kept, and a
+    failing row's value is the margin itself), ``soft = 0`` exactly when ``margin = 0``,
+    and for passing rows ``margin / R^(1/p) ≤ soft ≤ margin`` (R requirements): a soft
+    minimum of temperature 1/p, the p-norm of the reciprocal margins, whose limit p → ∞
+    is the minimum. Unlike the minimum it moves with every requirement, so a row that
+    brings any requirement nearer its bound ranks lower even while the minimum is held
+    by one that no dispersion moves (aero_uniform's first-step aileron). Not ok: −inf.
+    """
+    if not (isinstance(p, (int, float)) and math.isfinite(p) and p > 0):
+        raise ValueError(f"p = {p!r}: the soft margin's exponent must be a positive number")
+    _, ok, m = _margin_matrix(rows, study)
+    low = m.min(axis=1)
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        pos = np.where(m > 0, m, 1.0)  # placeholders where m ≤ 0: no 0 ** −p, no nan
+        s = np.sum(np.where(m > 0, pos ** (-p), np.inf), axis=1)
+        soft = np.where(np.isinf(s), 0.0, s ** (-1.0 / p))
+    return np.where(ok, np.where(low < 0, low, soft), NOT_OK_MARGIN)
