@@ -41,14 +41,15 @@ tests/test_layers.py checks it and this map against the tree.
     in-process or Dask workers · ``run`` the ``hmc-jax campaign`` driver
 - ``analysis``     what is read back
     ``metrics`` single-run metrics · ``statistics`` campaign statistics and intervals ·
-    ``report`` HTML/Markdown/JSON report · ``compare`` two campaigns · ``replay`` one
-    draw rerun · ``plots`` single-run figures · ``tables`` · ``robust_report`` the
-    figures of the margin, the search, subset simulation and the margin against scale
+    ``report`` HTML/Markdown/JSON report · ``regions`` where each requirement fails
+    (a depth-2 tree) · ``compare`` two campaigns · ``replay`` one draw rerun ·
+    ``plots`` single-run figures · ``tables`` · ``robust_report`` the figures of the
+    margin, the search, subset simulation and the margin against scale
 - ``robust``       where does it fail (docs/rare-events.md)
     ``space`` the dispersion space as search and standard normal coordinates ·
     ``evaluate`` points → rows through the engine · ``cmaes`` CMA-ES over a box ·
     ``subset`` subset simulation · ``search``, ``rare``, ``margin`` the commands ·
-    ``output`` their folders
+    ``worst`` the worst case of every requirement · ``output`` their resumable folders
 - ``runner``, ``cli``  the ``hmc-jax run`` writer and the command line on top
 - ``errors`` every exception · ``enums`` statuses as data under jit · ``files``
   atomic writes · ``interrupt`` Ctrl-C and SIGTERM

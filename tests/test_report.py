@@ -181,3 +181,45 @@ def test_distribution_figures_of_constant_and_nan_columns():
     assert "(0 finite)" in figs["dist_input_de"].caption
     assert "no finite value" in figs["dist_input_de"].caption
     assert all(len(f.png) > 1000 for f in figs.values())
+
+
+def _synthetic_trajectories(study, duration_s, n=5, dt=0.01):
+    """``n`` trajectories of every column the envelopes of ``study`` draw: a decaying
+    transient of a random size on each signal (its reference 0)."""
+    from hmc_jax.study.requirements import requirements
+    t = np.arange(0.0, duration_s, dt)
+    cols = dict.fromkeys(c for r in requirements(study) for c in (r.signal, r.reference) if c)
+    rng = np.random.default_rng(0)
+    return [pd.DataFrame({"t_s": t, **{c: rng.uniform(2, 4) * np.exp(-t / 0.3) for c in cols}})
+            for _ in range(n)]
+
+
+def test_envelopes_zoom_on_the_first_seconds_of_a_long_run():
+    """A 20 s run: a second column of panels showing [0, ENVELOPE_ZOOM_S] on each row's y
+    axis, drawing what the whole-run panel draws, and the caption says so; a 1.5 s run
+    (shorter than twice the window): one column, and the caption says why."""
+    import matplotlib.pyplot as plt
+
+    from hmc_jax.study import load
+    st = load(TINY)
+    n_rows = len(report.envelope_signals(st))
+    long = _synthetic_trajectories(st, 20.0)
+    fig = report.envelope_figure(long, st)
+    axs = np.array(fig.axes).reshape(n_rows, 2)
+    assert report.envelope_zoom_s(long[0]["t_s"]) == report.ENVELOPE_ZOOM_S == 3.0
+    for whole, zoom in axs:
+        assert zoom.get_xlim() == pytest.approx((0.0, 3.0))
+        assert whole.get_xlim()[1] >= 19.9
+        assert zoom.get_ylim() == pytest.approx(whole.get_ylim())
+        # the same median, bands, green bands and bound lines in both
+        assert (len(zoom.lines), len(zoom.collections)) == (len(whole.lines),
+                                                           len(whole.collections))
+    assert "Right column: the first 3 s" in report.envelope_caption(long)
+    plt.close(fig)
+    short = _synthetic_trajectories(st, 1.5)
+    fig = report.envelope_figure(short, st)
+    assert len(fig.axes) == n_rows
+    assert "One column: the run (1.5 s) is shorter" in report.envelope_caption(short)
+    assert "Right column" not in report.envelope_caption(short)
+    plt.close(fig)
+    assert report.fig_envelopes([], st) is None and report.envelope_figure([], st) is None

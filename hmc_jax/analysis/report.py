@@ -30,7 +30,8 @@ import pandas as pd  # noqa: E402
 
 from . import statistics as analysis  # noqa: E402
 from .plots import axis_limits, off_scale_note  # noqa: E402
-from . import robust_report  # noqa: E402
+from . import regions, robust_report  # noqa: E402
+from .robust_report import WORST_FILE, worst_table  # noqa: E402
 from .robust_report import png_base64 as _png  # noqa: E402
 from .tables import html_table, markdown_table  # noqa: E402
 from ..errors import AnalysisError  # noqa: E402
@@ -40,6 +41,10 @@ from ..study.requirements import requirements  # noqa: E402
 
 #: Envelopes against time: the median and two central bands (%), with their shading.
 ENVELOPE = (50.0, ((90.0, 0.35), (99.73, 0.15)))
+#: the first seconds of the run, drawn again zoomed beside the whole run's envelopes
+#: (:func:`envelope_zoom_s`): the rates and deflections peak within ~0.2 s and the
+#: transients die out by ~2 s (the 99.73 % bands of studies/mc/aero_uniform.toml)
+ENVELOPE_ZOOM_S = 3.0
 #: the files of a report folder (an existing folder holding only these may be replaced)
 REPORT_FILES = ("report.html", "report.md", "summary.json")
 #: the style of every report page (a wide table scrolls instead of leaving the page)
@@ -153,53 +158,137 @@ def envelope_signals(study) -> list[tuple[str, str, list]]:
     return list(out.values())
 
 
+def envelope_zoom_s(t) -> float | None:
+    """The window [t₀, t₀ + it] of the envelopes' zoomed right column: the fixed
+    :data:`ENVELOPE_ZOOM_S`, or None (one column) when the run lasts less than twice as
+    long, where a zoom would magnify less than 2x and mostly repeat the whole run.
+
+    Fixed rather than read from the data (the time by which every 99.73 % band has
+    settled): a signal the disturbance keeps moving (δe commanded against the pitch
+    disturbance) never settles, which would stretch such a window to the whole run on
+    exactly the long runs whose first second is squeezed; a fixed one also reads the
+    same in every report."""
+    t = np.asarray(t, float)
+    return ENVELOPE_ZOOM_S if len(t) and t[-1] - t[0] >= 2 * ENVELOPE_ZOOM_S else None
+
+
+class _EnvelopeRow(NamedTuple):
+    label: str          # the signal's axis label
+    median: np.ndarray  # at each time (NaN where no draw is finite)
+    bands: list         # (percent, shading, lo, hi) of each central band
+    green: list         # (times, lo, hi) of each tracking band drawn
+    dashed: list        # each amplitude bound drawn as ± lines
+    notes: list         # each requirement's note over the row
+
+
+def _envelope_row(trajs, t, col, label, reqs, settle_s) -> _EnvelopeRow:
+    """One signal's percentiles at each time, and each requirement on it as drawn: the
+    tracking band about the median reference (after settling where it applies), ± bound
+    lines, or named only, as off scale when it would flatten the signal (more than 5x
+    its range, :func:`~hmc_jax.analysis.plots.axis_limits`)."""
+    Y = np.stack([tr[col].to_numpy(float) for tr in trajs])
+    # a diverged draw's samples are NaN from its divergence on: the percentiles are
+    # of the finite samples at each time (none: a gap in the curve)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        median = np.nanpercentile(Y, ENVELOPE[0], axis=0)
+        bands = [(p, a, *np.nanpercentile(Y, [(100 - p) / 2, 100 - (100 - p) / 2], axis=0))
+                 for p, a in ENVELOPE[1]]
+    row = _EnvelopeRow(label, median, bands, [], [], [])
+    for r in reqs:
+        after = t >= settle_s if r.after_settle else np.ones_like(t, bool)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            centre = (np.nanmedian(np.stack([tr[r.reference].to_numpy(float)
+                                             for tr in trajs]), axis=0)
+                      if r.reference else np.zeros_like(t))
+        band = (centre - r.bound)[after], (centre + r.bound)[after]
+        lim = axis_limits(Y, np.concatenate(band), stretch=5.0)
+        if not np.isfinite(Y).any():
+            row.notes.append(f"{r.text}: no finite sample")
+        elif lim is None or not lim[2]:
+            row.notes.append(f"{r.text}: off scale")
+        elif r.reference or r.after_settle:
+            row.green.append((t[after], *band))
+            row.notes.append(f"{r.text}: green band")
+        else:
+            row.dashed.append(r.bound)
+            row.notes.append(f"{r.text}: dashed")
+    return row
+
+
+def _draw_envelope_panel(ax, t, row: _EnvelopeRow) -> None:
+    """One panel: the row's median, bands, green tracking bands and dashed bounds (the
+    whole-run and the zoomed column both draw through this, so they show the same)."""
+    ax.plot(t, row.median, "k", lw=1, label="median")
+    for p, a, lo, hi in row.bands:
+        ax.fill_between(t, lo, hi, color="C0", alpha=a, label=f"central {p:g} %")
+    for tg, lo, hi in row.green:
+        ax.fill_between(tg, lo, hi, color="g", alpha=0.15)
+    for b in row.dashed:
+        ax.axhline(b, color="r", ls="--", lw=1)
+        ax.axhline(-b, color="r", ls="--", lw=1)
+
+
+def envelope_figure(trajs: list[pd.DataFrame], study):
+    """The matplotlib figure of :func:`fig_envelopes` (None without trajectories): a row
+    per signal, the whole run on the left and, where :func:`envelope_zoom_s` gives a
+    window, its first seconds on the right, on the row's y axis (the whole run's)."""
+    if not trajs:
+        return None
+    t = trajs[0]["t_s"].to_numpy()
+    rows = [_envelope_row(trajs, t, col, label, reqs, study.sim.settle_s)
+            for col, label, reqs in envelope_signals(study)]
+    zoom = envelope_zoom_s(t)
+    ncol = 1 if zoom is None else 2
+    fig, axs = plt.subplots(len(rows), ncol, figsize=(8 + 3 * (ncol - 1), 2.0 * len(rows)),
+                            sharex="col", sharey="row", squeeze=False,
+                            gridspec_kw={"width_ratios": [2, 1][:ncol]})
+    for panels, row in zip(axs, rows):
+        for ax in panels:
+            _draw_envelope_panel(ax, t, row)
+        panels[0].set_title("; ".join(row.notes), fontsize=8, loc="left")
+        panels[0].set_ylabel(row.label)
+    if zoom is not None:
+        axs[0, 1].set_xlim(t[0], t[0] + zoom)  # shared down the column
+        axs[0, 1].set_title(f"first {zoom:g} s, zoomed", fontsize=8, loc="left")
+        axs[-1, 1].set_xlabel("time t [s]")
+    axs[0, 0].legend(fontsize=7, loc="upper right")
+    axs[-1, 0].set_xlabel("time t [s]")
+    fig.tight_layout()
+    return fig
+
+
 def fig_envelopes(trajs: list[pd.DataFrame], study) -> str | None:
     """Percentile envelopes (median, 90 %, 99.73 % of |·| bands) against time, with each
     requirement on the signal: the tracking band about the median command after
     settling, ± bound lines; one that would flatten the signal (more than 5x its
-    range, :func:`~hmc_jax.analysis.plots.axis_limits`) is named as off scale."""
+    range, :func:`~hmc_jax.analysis.plots.axis_limits`) is named as off scale. Beside
+    the whole run, its first :data:`ENVELOPE_ZOOM_S` seconds zoomed, where the rates and
+    deflections peak (a run shorter than twice that: the whole run only,
+    :func:`envelope_zoom_s`)."""
+    fig = envelope_figure(trajs, study)
+    return None if fig is None else _png(fig)
+
+
+def envelope_caption(trajs: list[pd.DataFrame]) -> str:
+    """The caption of :func:`fig_envelopes`, saying what its right column shows or why
+    it has none."""
+    text = (f"Envelopes against time of the {len(trajs)} stored trajectories: median and "
+            "central 90 % and 99.73 % bands of each signal a requirement constrains; the "
+            "requirements over each panel (tracking bands after settling in green, "
+            "amplitude bounds dashed).")
     if not trajs:
-        return None
-    sig = envelope_signals(study)
-    t = trajs[0]["t_s"].to_numpy()
-    fig, axs = plt.subplots(len(sig), 1, figsize=(8, 2.0 * len(sig)), sharex=True)
-    for ax, (col, label, reqs) in zip(np.atleast_1d(axs), sig):
-        Y = np.stack([tr[col].to_numpy(float) for tr in trajs])
-        # a diverged draw's samples are NaN from its divergence on: the percentiles are
-        # of the finite samples at each time (none: a gap in the curve)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            ax.plot(t, np.nanpercentile(Y, ENVELOPE[0], axis=0), "k", lw=1, label="median")
-            for p, a in ENVELOPE[1]:
-                lo, hi = np.nanpercentile(Y, [(100 - p) / 2, 100 - (100 - p) / 2], axis=0)
-                ax.fill_between(t, lo, hi, color="C0", alpha=a, label=f"central {p:g} %")
-        notes = []
-        for r in reqs:
-            after = t >= study.sim.settle_s if r.after_settle else np.ones_like(t, bool)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                centre = (np.nanmedian(np.stack([tr[r.reference].to_numpy(float)
-                                                 for tr in trajs]), axis=0)
-                          if r.reference else np.zeros_like(t))
-            band = (centre - r.bound)[after], (centre + r.bound)[after]
-            lim = axis_limits(Y, np.concatenate(band), stretch=5.0)
-            if not np.isfinite(Y).any():
-                notes.append(f"{r.text}: no finite sample")
-            elif lim is None or not lim[2]:
-                notes.append(f"{r.text}: off scale")
-            elif r.reference or r.after_settle:
-                ax.fill_between(t[after], *band, color="g", alpha=0.15)
-                notes.append(f"{r.text}: green band")
-            else:
-                ax.axhline(r.bound, color="r", ls="--", lw=1)
-                ax.axhline(-r.bound, color="r", ls="--", lw=1)
-                notes.append(f"{r.text}: dashed")
-        ax.set_title("; ".join(notes), fontsize=8, loc="left")
-        ax.set_ylabel(label)
-    np.atleast_1d(axs)[0].legend(fontsize=7, loc="upper right")
-    np.atleast_1d(axs)[-1].set_xlabel("time t [s]")
-    fig.tight_layout()
-    return _png(fig)
+        return text
+    t = trajs[0]["t_s"].to_numpy(float)
+    zoom = envelope_zoom_s(t)
+    if zoom is None:
+        return text + (f" One column: the run ({t[-1] - t[0]:.2g} s) is shorter than twice "
+                       f"the {ENVELOPE_ZOOM_S:g} s zoom window, so its start is not drawn "
+                       "again zoomed.")
+    return text + (f" Right column: the first {zoom:g} s of the same envelopes, bands and "
+                   "bounds, stretched in time on the row's y axis, where the rates and "
+                   "deflections peak.")
 
 
 def load_trajectories(folder: Path, study, draws=None) -> tuple[list[pd.DataFrame], list[str]]:
@@ -242,6 +331,8 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     folder = Path(folder)
     if (folder / "margin.json").is_file() and not (folder / "manifest.json").exists():
         return write_margin_report(folder, out)
+    if (folder / WORST_FILE).is_file() and not (folder / "manifest.json").exists():
+        return write_worst_report(folder, out)
     out = check_replaceable(out if out is not None else folder / "report",
                     "--out" if out is not None else "--out (default DIR/report)", REPORT_FILES)
     df, study, manifest = analysis.load_campaign(folder)
@@ -287,11 +378,7 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
             f"({', '.join(strongest)}); red crosses: draws that failed a requirement; the "
             f"bound of {w.name} ({w.text}) dashed where on scale.")
     trajs, stray = load_trajectories(folder, study, df["draw"])
-    figs["envelopes"] = _figure(
-        fig_envelopes(trajs, study),
-        f"Envelopes against time of the {len(trajs)} stored trajectories: median and central "
-        "90 % and 99.73 % bands of each signal a requirement constrains; the requirements "
-        "over each panel (tracking bands after settling in green, amplitude bounds dashed).")
+    figs["envelopes"] = _figure(fig_envelopes(trajs, study), envelope_caption(trajs))
     figs = {k: v for k, v in figs.items() if v is not None}
 
     all_row = req[req["requirement"] == "all"].iloc[0]
@@ -359,8 +446,18 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     if not trajs:
         notes.append("No trajectories stored: rerun the campaign command with "
                      "--trajectories I,J,... for the envelopes against time.")
+    # where each requirement fails, for sampled draws only (as the sensitivities)
+    found = regions.study_failure_regions(df, study) if sampled else []
+    summ["failure_regions"] = [r.to_json() for r in found]
+    if sampled:
+        notes.append(regions.METHOD)
+        region_rows = [("Failure regions per requirement", regions.region_table(found))]
+    else:
+        summ["failure_regions_left_out"] = regions.LEFT_OUT
+        notes.append(regions.LEFT_OUT)
+        region_rows = []
     sections = extra_sections + [
-        ("Status of the draws", status), ("Requirements", req_show),
+        ("Status of the draws", status), ("Requirements", req_show), *region_rows,
         ("Percentiles and 95 % upper tolerance bounds", pct),
         ("LMI health (shares of channel-steps)", health),
         (ident_title, ident),
@@ -471,19 +568,92 @@ def write_margin_report(folder: Path, out=None) -> dict[str, Path]:
         raise AnalysisError(f"{str(folder / 'margin.json')!r}: not a margin summary "
                             f"({type(exc).__name__}: {exc})") from None
     png, cap = robust_report.fig_margin_scale(rows)
-    tab = pd.DataFrame(rows)
+    tab = pd.DataFrame([{k: v for k, v in r.items() if k != "requirements"} for r in rows])
+    per = pd.DataFrame(m.get("per_requirement") or [])
+    per_fig = robust_report.fig_margin_scale_requirements(rows)
     title = f"Robustness margin: {m.get('study')}"
-    md = [f"# {title}", "", f"**{headline}**", "", markdown_table(tab), "", f"- {cap}", ""]
-    cap_e = html.escape(cap, quote=True)
+    per_title = "Per requirement: the largest tested scale at which it holds"
+    md = [f"# {title}", "", f"**{headline}**", ""]
+    if len(per):
+        md += [f"## {per_title}", "", markdown_table(per), ""]
+    md += ["## Scales", "", markdown_table(tab), "", f"- {cap}", ""]
+    if per_fig:
+        md += [f"- {per_fig[1]}", ""]
+
+    def fig_html(png_cap):
+        png, cap = png_cap
+        cap_e = html.escape(cap, quote=True)
+        return (f"<figure><img alt=\"{cap_e}\" src='data:image/png;base64,{png}'/>"
+                f"<figcaption>{cap_e}</figcaption></figure>")
     page = ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>"
             f"{html.escape(title)}</title><style>{CSS}</style></head><body>"
             f"<h1>{html.escape(title)}</h1><p><b>{html.escape(headline)}</b></p>"
             f"<p>Command: <code>{html.escape(str(m.get('command')))}</code>. Each scale's "
             "campaign and search are ordinary folders (scale-S/mc, scale-S/search) with "
-            f"their own reports.</p><div class='wide'>{html_table(tab)}</div><figure><img alt=\"{cap_e}\" "
-            f"src='data:image/png;base64,{png}'/><figcaption>{cap_e}</figcaption></figure>"
+            "their own reports. A requirement holds at a scale when its own margin is "
+            "≥ 0 in every Monte Carlo draw and every search evaluation there (the search "
+            "minimises the draw margin; hmc-jax search --each-requirement searches each "
+            "requirement).</p>"
+            + (f"<h2>{html.escape(per_title)}</h2><div class='wide'>{html_table(per)}</div>"
+               if len(per) else "")
+            + (fig_html(per_fig) if per_fig else "")
+            + f"<h2>Scales</h2><div class='wide'>{html_table(tab)}</div>{fig_html((png, cap))}"
             "</body></html>")
-    summ = {"headline": m["headline"], "scales": rows, "figures": ["margin_scale"]}
+    summ = {"headline": m["headline"], "scales": rows,
+            "per_requirement": m.get("per_requirement"),
+            "figures": ["margin_scale"] + (["margin_scale_requirements"] if per_fig else [])}
+
+    def fill(tmp: Path):
+        write_text(tmp / "report.html", page)
+        write_text(tmp / "report.md", "\n".join(md))
+        write_json(tmp / "summary.json", summ)
+
+    replace_folder(out, fill)
+    return {"html": out / "report.html", "md": out / "report.md", "json": out / "summary.json"}
+
+
+def write_worst_report(folder: Path, out=None) -> dict[str, Path]:
+    """The report of an ``hmc-jax search --each-requirement`` folder: the worst case per
+    requirement first (:func:`hmc_jax.robust.worst.table`), then its figure."""
+    import json
+    out = check_replaceable(out if out is not None else folder / "report",
+                            "--out" if out is not None else "--out (default DIR/report)",
+                            REPORT_FILES)
+    try:
+        res = json.loads((folder / WORST_FILE).read_text(encoding="utf-8"))
+        tab = worst_table(res)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise AnalysisError(f"{str(folder / WORST_FILE)!r}: not a worst-case summary "
+                            f"({type(exc).__name__}: {exc})") from None
+    png, cap = robust_report.fig_worst_cases(res)
+    flat = [r["requirement"] for r in res["requirements"] if r["plant_independent"]]
+    broken = [r["requirement"] for r in res["requirements"] if not r["holds"]]
+    lead = (f"The worst case of each of the {len(res['requirements'])} requirements of "
+            f"{res['study']}: a Monte Carlo campaign and one CMA-ES search per requirement "
+            f"of its own margin, {res['budget_per_requirement']} simulations each "
+            f"({res['simulations']} in all, seed {res['seed']}). "
+            + (f"Broken somewhere: {', '.join(broken)}. " if broken else
+               "No requirement was broken by any draw or search. ")
+            + (f"Plant-independent (the same margin to {res['flat_tolerance']:g} in every "
+               f"draw, so not searched): {', '.join(flat)}." if flat else
+               "Every requirement moves with the dispersions."))
+    title = f"Worst case per requirement: {res['study']}"
+    notes = [f"Command: {res.get('command')}",
+             "Each replay command reruns the row in its batch and compares it with the "
+             "stored one (hmc-jax replay says 'reproduced').",
+             "mc/ is an ordinary campaign folder and each <requirement>/ an ordinary search "
+             "folder: each has its own report (hmc-jax report DIR/mc)."]
+    md = [f"# {title}", "", f"**{lead}**", ""] + [f"- {n}" for n in notes] + [
+        "", "## Worst case per requirement", "", markdown_table(tab), "", f"- {cap}", ""]
+    cap_e = html.escape(cap, quote=True)
+    page = ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>"
+            f"{html.escape(title)}</title><style>{CSS}</style></head><body>"
+            f"<h1>{html.escape(title)}</h1><p class='verdict'><b>{html.escape(lead)}</b></p>"
+            "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>"
+            f"<h2>Worst case per requirement</h2><div class='wide'>{html_table(tab)}</div>"
+            f"<figure><img alt=\"{cap_e}\" src='data:image/png;base64,{png}'/>"
+            f"<figcaption>{cap_e}</figcaption></figure></body></html>")
+    summ = {"lead": lead, "requirements": res["requirements"], "figures": ["worst_cases"]}
 
     def fill(tmp: Path):
         write_text(tmp / "report.html", page)
