@@ -5,6 +5,9 @@ problem and on a study (default ``studies/mc/aero_wide.toml``).
     python benchmarks/rare_events.py --json OUT.json [--figure OUT.png]
         [--study studies/mc/aero_wide.toml] [--mc-draws 400] [--per-level 300]
         [--population 32] [--search-budget 320] [--skip-study]
+        [--first-failure] [--only first-failure] [--first-failure-seeds 5]
+        [--first-failure-studies aero_wide,rare_tiny] [--first-failure-budget 320]
+        [--first-failure-population P] [--first-failure-dir DIR]
 
 Analytic problem (Au & Beck 2001's test case form): g(u) = β − Σ u_i / √d, u ~ N(0, I_d),
 d = 10, failure g < 0, p_f = Φ(−β) exactly; β = 3 and 4.5. The same algorithms as the
@@ -25,6 +28,19 @@ sequential rule above on the campaign's rows (or "not reached" within --mc-draws
 subset simulation the evaluations it used. Every count is a number of flights; the
 seconds are wall time on this machine (the ratio between methods is the point, not the
 seconds).
+
+First failures by search objective (``--first-failure``, or ``--only first-failure`` for
+these rows alone; the JSON's key ``first_failure``): per study of
+``--first-failure-studies`` (a name of :data:`FIRST_FAILURE_STUDIES` or a path) and per
+seed s = 1..``--first-failure-seeds``, the simulations to a first failure of (i) plain
+Monte Carlo: ``run_campaign(study, draws=B, seed=s)`` (the study's chunk), the first row
+in draw order with ``passed`` false, + 1; (ii) ``run_search(..., objective="margin")``
+and (iii) ``run_search(..., objective="soft")``, both ``--stop-at-failure
+--no-baseline --budget B --seed s``, the manifest's ``first_failure_after``. B =
+``--first-failure-budget``, the population ``--first-failure-population`` (default: the
+search's own default, the study's chunk capped at 32). A run that finds no failure in its
+B simulations gives None; in the median it counts as B + 1 (above every reached value),
+and a median that lands on one is reported as the string "> B".
 """
 from __future__ import annotations
 
@@ -148,6 +164,82 @@ def study_part(study: Path, mc_draws: int, per_level: int, population: int,
     return out
 
 
+#: short names of ``--first-failure-studies``
+FIRST_FAILURE_STUDIES = {"aero_wide": "studies/mc/aero_wide.toml",
+                         "rare_tiny": "tests/data/rare_tiny.toml"}
+FIRST_FAILURE_METHODS = ("mc", "search_margin", "search_soft")
+
+
+def median_first(values: list, budget: int):
+    """Median of first-failure counts with None (not reached in ``budget``) counted as
+    ``budget + 1``; a median at or above that is reported as ``"> budget"``."""
+    m = float(np.median([budget + 1 if v is None else v for v in values]))
+    return f"> {budget}" if m > budget else m
+
+
+def first_failure_part(studies: list[str], seeds: int, budget: int, population: int | None,
+                       work: Path | None = None) -> dict:
+    """Simulations to a first failure of plain Monte Carlo, CMA-ES on the draw margin and
+    CMA-ES on the soft margin, per study and seed (the module docstring)."""
+    from hmc_jax.campaign.run import run_campaign
+    from hmc_jax.robust.search import run_search
+    work = Path(tempfile.mkdtemp(prefix="hmc-first-failure-")) if work is None else work
+    out: dict = {"budget": budget, "seeds": list(range(1, seeds + 1)),
+                 "population": population if population is not None
+                 else "the search's default: min(study chunk, 32)",
+                 "median_rule": f"None (not reached within the budget) counts as budget + 1; "
+                                f"a median above the budget is written '> budget'",
+                 "folders": str(work), "studies": {}}
+    for name in studies:
+        path = ROOT / FIRST_FAILURE_STUDIES.get(name, name)
+        tag = Path(path).stem
+        res: dict = {"study": str(path.relative_to(ROOT) if path.is_relative_to(ROOT)
+                                  else path)}
+        for m in FIRST_FAILURE_METHODS:
+            res[m] = {"per_seed": {}, "requirement": {}, "seconds": {}}
+        for s in out["seeds"]:
+            t0 = time.perf_counter()
+            folder = work / f"{tag}-mc-seed{s}"
+            run_campaign(path, folder, draws=budget, seed=s, progress=False)
+            rows = pd.read_parquet(folder / "draws.parquet").sort_values("draw")
+            bad = np.flatnonzero(~rows["passed"].to_numpy(bool))
+            mc = res["mc"]
+            mc["per_seed"][s] = int(bad[0]) + 1 if len(bad) else None
+            mc["requirement"][s] = (str(rows["margin_requirement"].iloc[bad[0]])
+                                    if len(bad) else None)
+            mc["seconds"][s] = time.perf_counter() - t0
+            mc["chunk"] = json.loads((folder / "manifest.json").read_text())["identity"]["chunk"]
+            for obj in ("margin", "soft"):
+                t0 = time.perf_counter()
+                folder = work / f"{tag}-search-{obj}-seed{s}"
+                run_search(path, folder, budget=budget, population=population, seed=s,
+                           stop_at_failure=True, baseline=False, progress=False,
+                           objective=obj)
+                man = json.loads((folder / "manifest.json").read_text())["search"]
+                rows = pd.read_parquet(folder / "draws.parquet")
+                # the first row failing any requirement, beside the objective's rule
+                bad = np.flatnonzero(~rows["passed"].to_numpy(bool))
+                r = res[f"search_{obj}"]
+                r["per_seed"][s] = man["first_failure_after"]
+                r.setdefault("first_not_passed", {})[s] = int(bad[0]) + 1 if len(bad) else None
+                ff = man["first_failure_after"]
+                r["requirement"][s] = (None if ff is None
+                                       else str(rows["margin_requirement"].iloc[ff - 1]))
+                r.setdefault("evaluations", {})[s] = man["evaluations"]
+                r.setdefault("stopped", {})[s] = man["stopped"]
+                r["population"] = man["population"]
+                r["seconds"][s] = time.perf_counter() - t0
+            print(f"{tag} seed {s}: " + ", ".join(f"{m} {res[m]['per_seed'][s]}"
+                                                   for m in FIRST_FAILURE_METHODS),
+                  file=sys.stderr, flush=True)
+        for m in FIRST_FAILURE_METHODS:
+            v = list(res[m]["per_seed"].values())
+            res[m]["median"] = median_first(v, budget)
+            res[m]["not_reached"] = sum(x is None for x in v)
+        out["studies"][tag] = res
+    return out
+
+
 def figure(res: dict, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -189,19 +281,40 @@ def main(argv=None) -> int:
     ap.add_argument("--population", type=int, default=32)
     ap.add_argument("--search-budget", type=int, default=320)
     ap.add_argument("--skip-study", action="store_true")
+    ap.add_argument("--first-failure", action="store_true",
+                    help="add the first-failure rows by search objective (key first_failure)")
+    ap.add_argument("--only", choices=("first-failure",), default=None,
+                    help="run only these rows (not the analytic problem and the study part)")
+    ap.add_argument("--first-failure-seeds", type=int, default=5)
+    ap.add_argument("--first-failure-studies", default="aero_wide,rare_tiny",
+                    help=f"comma-separated: {', '.join(FIRST_FAILURE_STUDIES)} or paths")
+    ap.add_argument("--first-failure-budget", type=int, default=320,
+                    help="simulations per search and Monte Carlo draws per seed")
+    ap.add_argument("--first-failure-population", type=int, default=None,
+                    help="CMA-ES population (default: the search's, min(study chunk, 32))")
+    ap.add_argument("--first-failure-dir", default=None,
+                    help="keep the runs' folders here (a complete one is reused)")
     ap.add_argument("--figure-only", metavar="JSON", default=None,
                     help="redraw --figure from a results file instead of measuring")
     a = ap.parse_args(argv)
     if a.figure_only:
         figure(json.loads(Path(a.figure_only).read_text()), Path(a.figure))
         return 0
-    res = {"machine": {"python": platform.python_version(), "cpus": __import__("os").cpu_count()},
-           "analytic": [analytic(3.0), analytic(4.5)]}
-    if not a.skip_study:
+    res = {"machine": {"python": platform.python_version(), "cpus": __import__("os").cpu_count()}}
+    if a.only is None:
+        res["analytic"] = [analytic(3.0), analytic(4.5)]
+    if a.first_failure or a.only == "first-failure":
+        t0 = time.perf_counter()
+        res["first_failure"] = first_failure_part(
+            [n.strip() for n in a.first_failure_studies.split(",") if n.strip()],
+            a.first_failure_seeds, a.first_failure_budget, a.first_failure_population,
+            None if a.first_failure_dir is None else Path(a.first_failure_dir))
+        res["first_failure"]["seconds"] = time.perf_counter() - t0
+    if a.only is None and not a.skip_study:
         res["study"] = study_part(Path(a.study), a.mc_draws, a.per_level, a.population,
                                   a.search_budget)
     Path(a.json).write_text(json.dumps(res, indent=1, default=str))
-    if a.figure:
+    if a.figure and "analytic" in res:
         figure(res, Path(a.figure))
     print(json.dumps(res, indent=1, default=str)[:4000])
     return 0

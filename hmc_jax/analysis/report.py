@@ -581,10 +581,7 @@ def write_margin_report(folder: Path, out=None) -> dict[str, Path]:
         md += [f"- {per_fig[1]}", ""]
 
     def fig_html(png_cap):
-        png, cap = png_cap
-        cap_e = html.escape(cap, quote=True)
-        return (f"<figure><img alt=\"{cap_e}\" src='data:image/png;base64,{png}'/>"
-                f"<figcaption>{cap_e}</figcaption></figure>")
+        return _figure_html(*png_cap)
     page = ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>"
             f"{html.escape(title)}</title><style>{CSS}</style></head><body>"
             f"<h1>{html.escape(title)}</h1><p><b>{html.escape(headline)}</b></p>"
@@ -602,14 +599,7 @@ def write_margin_report(folder: Path, out=None) -> dict[str, Path]:
     summ = {"headline": m["headline"], "scales": rows,
             "per_requirement": m.get("per_requirement"),
             "figures": ["margin_scale"] + (["margin_scale_requirements"] if per_fig else [])}
-
-    def fill(tmp: Path):
-        write_text(tmp / "report.html", page)
-        write_text(tmp / "report.md", "\n".join(md))
-        write_json(tmp / "summary.json", summ)
-
-    replace_folder(out, fill)
-    return {"html": out / "report.html", "md": out / "report.md", "json": out / "summary.json"}
+    return _write_report_folder(out, page, md, summ)
 
 
 def write_worst_report(folder: Path, out=None) -> dict[str, Path]:
@@ -645,16 +635,18 @@ def write_worst_report(folder: Path, out=None) -> dict[str, Path]:
              "folder: each has its own report (hmc-jax report DIR/mc)."]
     md = [f"# {title}", "", f"**{lead}**", ""] + [f"- {n}" for n in notes] + [
         "", "## Worst case per requirement", "", markdown_table(tab), "", f"- {cap}", ""]
-    cap_e = html.escape(cap, quote=True)
     page = ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>"
             f"{html.escape(title)}</title><style>{CSS}</style></head><body>"
             f"<h1>{html.escape(title)}</h1><p class='verdict'><b>{html.escape(lead)}</b></p>"
             "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>"
             f"<h2>Worst case per requirement</h2><div class='wide'>{html_table(tab)}</div>"
-            f"<figure><img alt=\"{cap_e}\" src='data:image/png;base64,{png}'/>"
-            f"<figcaption>{cap_e}</figcaption></figure></body></html>")
+            f"{_figure_html(png, cap)}</body></html>")
     summ = {"lead": lead, "requirements": res["requirements"], "figures": ["worst_cases"]}
+    return _write_report_folder(out, page, md, summ)
 
+
+def _write_report_folder(out: Path, page: str, md: list[str], summ: dict) -> dict[str, Path]:
+    """report.html, report.md and summary.json into ``out``, the folder whole or not at all."""
     def fill(tmp: Path):
         write_text(tmp / "report.html", page)
         write_text(tmp / "report.md", "\n".join(md))
@@ -662,6 +654,12 @@ def write_worst_report(folder: Path, out=None) -> dict[str, Path]:
 
     replace_folder(out, fill)
     return {"html": out / "report.html", "md": out / "report.md", "json": out / "summary.json"}
+
+
+def _figure_html(png: str, cap: str) -> str:
+    cap_e = html.escape(cap, quote=True)
+    return (f"<figure><img alt=\"{cap_e}\" src='data:image/png;base64,{png}'/>"
+            f"<figcaption>{cap_e}</figcaption></figure>")
 
 
 def _figure(png: str | None, caption: str) -> Figure | None:
