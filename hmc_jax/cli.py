@@ -265,6 +265,13 @@ def _cmd_margin(args) -> int:
               f"[{r['ci_low']:.3f}, {r['ci_high']:.3f}] ({r['mc_draws']} draws)  "
               f"worst margin found {_margin(r['search_worst_margin'])} "
               f"({r['search_worst_requirement']})", file=sys.stderr)
+    for r in m.get("per_requirement") or []:
+        held = ("fails at every tested scale" if r["holds_up_to_scale"] is None else
+                f"holds up to scale {r['holds_up_to_scale']:g}"
+                + (f", fails at {r['first_failing_scale']:g}" if r["bounded"] else
+                   " (every tested scale)"))
+        print(f"  {r['requirement']:16s} {held}; worst margin at the largest scale "
+              f"{_margin(r['worst_margin_at_largest_scale'])}", file=sys.stderr)
     print(f"{out}: {m['headline']['text']}", file=sys.stderr)
     return 0
 

@@ -182,14 +182,15 @@ def fig_margin_scale_requirements(rows: list[dict]) -> tuple[str, str] | None:
                  float)
     W = np.where(np.isnan(W), -np.inf, W)
     floor = _floor(W)
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    fig, ax = plt.subplots(figsize=(10, 4.5))
     styles = ["o-", "s-", "^-", "D-", "v-", "o--", "s--", "^--", "D--", "v--", "o:", "s:"]
     for j, n in enumerate(names):
         ax.plot(s, np.maximum(W[:, j], floor), styles[j % len(styles)], label=n, ms=4)
     ax.axhline(0.0, color="r", ls="--", lw=1)
     ax.set_xlabel("dispersion scale")
     ax.set_ylabel("worst margin of the requirement")
-    ax.legend(fontsize=7, ncol=2, loc="lower left")
+    # beside the axes: inside, it hides the lines it names (they span the whole width)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     cap = ("Each requirement's worst own margin ((bound − value)/bound, the lowest over the "
            "scale's Monte Carlo draws and its search's evaluations) against the dispersion "
