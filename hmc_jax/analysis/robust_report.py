@@ -220,7 +220,9 @@ def fig_worst_cases(result: dict) -> tuple[str, str]:
     ax.set_yticks(y, [r["requirement"] for r in rows], fontsize=8)
     ax.invert_yaxis()
     ax.set_xlabel("worst margin found ((bound − value)/bound; negative = broken)")
-    ax.legend(fontsize=8, loc="lower right")
+    # above the axes: inside, it covers the bars of the last rows
+    ax.legend(fontsize=8, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2,
+              frameon=False)
     fig.tight_layout()
     cap = ("Each requirement's worst own margin: by the Monte Carlo campaign (blue) and by "
            "a CMA-ES search of that margin alone (orange), with the same number of "
