@@ -48,7 +48,8 @@ tests/test_layers.py checks it and this map against the tree.
 - ``robust``       where does it fail (docs/rare-events.md)
     ``space`` the dispersion space as search and standard normal coordinates ·
     ``evaluate`` points → rows through the engine · ``cmaes`` CMA-ES over a box ·
-    ``subset`` subset simulation · ``search``, ``rare``, ``margin`` the commands ·
+    ``subset`` subset simulation · ``lockstep`` its independent runs in full batches ·
+    ``search``, ``rare``, ``margin`` the commands ·
     ``worst`` the worst case of every requirement · ``output`` their resumable folders
 - ``runner``, ``cli``  the ``hmc-jax run`` writer and the command line on top
 - ``errors`` every exception · ``enums`` statuses as data under jit · ``files``

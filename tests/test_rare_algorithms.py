@@ -11,6 +11,10 @@ Subset simulation (``robust.subset``; Au & Beck 2001, Prob. Eng. Mech. 16:263-27
 g(u) = β - Σ u_i / √d with u ~ N(0, I_d). Σ u_i / √d ~ N(0, 1), so
 p_f = P(g < 0) = Φ(-β) exactly: 1.350e-3 at β = 3, 3.398e-6 at β = 4.5. Second
 implementation: OpenTURNS ``SubsetSampling`` on the same problems.
+
+Runs in lockstep (``robust.lockstep``): against the runs one after another (the rule of
+``hmc-jax rare`` before it, written out here), bitwise, on g(u) = 1 for u_0 ≤ 1.6,
+2.6 - u_0 beyond (a plateau over 94.5 % of the space; p_f = Φ(-2.6) = 4.66e-3 exactly).
 """
 import math
 
@@ -19,6 +23,7 @@ import pytest
 from scipy.stats import norm
 
 from hmc_jax.robust.cmaes import minimize
+from hmc_jax.robust.lockstep import run_pooled
 from hmc_jax.robust.subset import combine, subset_simulation
 
 C = np.array([-0.3, 0.2, 0.5, 0.7, 1.4])
@@ -268,3 +273,96 @@ def test_subset_gets_below_a_plateau_covering_most_of_the_space():
     truth = norm.cdf(-3.0)
     assert abs(r.probability - truth) < 3 * r.cov * r.probability
     assert r.evaluations < 10_000
+
+
+# --- several runs in lockstep (robust.lockstep) ----------------------------------------
+
+def plateau(u):
+    """1.0 on u_0 ≤ 1.6 (94.5 % of the space: more than N - p0·N samples of level 0 tie
+    there), 2.6 - u_0 < 1 beyond: g < 0 exactly where u_0 > 2.6, p_f = Φ(-2.6)."""
+    return np.where(u[:, 0] > 1.6, 2.6 - u[:, 0], 1.0)
+
+
+def one_after_another(g, d, *, n, seed, max_levels, budget, target_cov, batch):
+    """The runs of ``hmc-jax rare`` before lockstep (one run at a time, each given the
+    budget left; stop at the target, at a run stopped short, or with less than N left),
+    and the engine batches their calls took (a call of k points: ⌈k / batch⌉)."""
+    runs, count, batches = [], 0, 0
+    while budget - count >= n:
+        r = subset_simulation(g, d, n_per_level=n, seed=seed + len(runs),
+                              max_levels=max_levels, budget=budget - count)
+        runs.append(r)
+        count += r.evaluations
+        batches += sum(-(-k // batch) for k in np.bincount(r.batch))
+        done = [x for x in runs if x.converged]
+        if (done and combine(done)[1] <= target_cov) or not r.converged:
+            break
+    return runs, batches
+
+
+def _pooled(g, d, **kw):
+    calls = []
+
+    def evaluate(z, run, level, chain):
+        calls.append((z.copy(), run, level, chain))
+        return g(z)
+
+    return run_pooled(evaluate, d, **kw), calls
+
+
+@pytest.mark.parametrize("target_cov, budget, max_levels", [
+    (0.15, 100_000, 20),   # 15 runs: every batch full
+    (0.1, 3_000, 20),      # the budget decides: runs wait on it
+    (0.1, 100_000, 2),     # the first run stops short: the one started beside it is not needed
+    (0.05, 20_000, 20),    # the last run stops on the budget
+])
+def test_lockstep_runs_are_the_runs_one_after_another(target_cov, budget, max_levels):
+    """Each run kept is bitwise the run alone with its seed and budget (samples, g,
+    levels, chains, calls, thresholds, estimate); the runs kept are those of one run
+    after another; every evaluation is logged with its run, level and chain; the engine
+    takes at most as many batches, and the total stays within the budget."""
+    kw = dict(n=200, seed=3, max_levels=max_levels, budget=budget, target_cov=target_cov)
+    alone, batches_alone = one_after_another(plateau, 4, batch=20, **kw)
+    pooled, calls = _pooled(plateau, 4, batch=20, n_per_level=kw.pop("n"), p0=0.1, **kw)
+    assert len(pooled.runs) == len(alone)
+    for a, b in zip(alone, pooled.runs):
+        for f in ("z", "g", "level", "chain", "batch"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f), strict=True)
+        assert (a.levels, a.probability, a.cov, a.stopped) == (
+            b.levels, b.probability, b.cov, b.stopped)
+    z = np.concatenate([c[0] for c in calls])
+    for f, i in (("run", 1), ("level", 2), ("chain", 3)):
+        np.testing.assert_array_equal(getattr(pooled, f), np.concatenate([c[i] for c in calls]))
+    for k, r in enumerate(pooled.runs):
+        mine = pooled.run == k
+        np.testing.assert_array_equal(z[mine], r.z)
+        np.testing.assert_array_equal(pooled.level[mine], r.level)
+        np.testing.assert_array_equal(pooled.chain[mine], r.chain)
+    assert np.bincount(pooled.run).tolist() == (
+        [r.evaluations for r in pooled.runs] + list(pooled.cancelled))
+    assert pooled.batches == len(calls) and max(len(c[0]) for c in calls) <= 20
+    assert pooled.batches <= batches_alone
+    assert len(z) <= budget
+
+
+def test_lockstep_fills_the_plateau_level_batches():
+    """Alone, every run's level 0 has fewer than p0·N samples below the plateau, so its
+    level 1 runs m < 20 chains: batches of m padded to 20. In lockstep every batch holds
+    20 points, and the 15 runs the CoV target 0.15 needs take 408 batches instead of 561;
+    a rerun asks for the same batches (the resume of ``hmc-jax rare``)."""
+    kw = dict(n_per_level=200, p0=0.1, seed=3, max_levels=20, budget=100_000,
+              target_cov=0.15, batch=20)
+    pooled, calls = _pooled(plateau, 4, **kw)
+    alone, batches_alone = one_after_another(
+        plateau, 4, n=200, seed=3, max_levels=20, budget=100_000, target_cov=0.15, batch=20)
+    for r in alone:
+        assert r.levels[0].threshold == 1.0 and r.levels[0].probability < 0.1  # plateau
+        assert np.bincount(r.batch[r.level == 1]).max() < 20
+    assert [len(c[0]) for c in calls] == [20] * pooled.batches
+    assert (len(pooled.runs), pooled.batches, batches_alone) == (15, 408, 561)
+    mean, cov, _ = combine(pooled.runs)
+    assert cov <= 0.15 and abs(mean - norm.cdf(-2.6)) < 3 * cov * mean
+    again, calls_again = _pooled(plateau, 4, **kw)
+    assert len(calls_again) == len(calls) and all(
+        np.array_equal(a[0], b[0]) for a, b in zip(calls, calls_again))
+    np.testing.assert_array_equal(again.run, pooled.run)

@@ -4,15 +4,20 @@ Failure is ``margin < 0`` (a requirement broken, or a draw not ``ok``). Subset
 simulation (Au & Beck 2001, :func:`hmc_jax.robust.subset.subset_simulation`) writes
 p_f = P(m < 0) as a product of conditional probabilities of nested events
 {m < b_1} ⊃ {m < b_2} ⊃ … ⊃ {m < 0}, each ≈ p0, estimated by Markov chains in the
-standard normal space of the dispersions (:mod:`hmc_jax.robust.space`); every chain
-step is one batch of the engine (``p0 · N`` flights). Independent runs (seeds
-``seed, seed + 1, …``) are added until the pooled estimate's coefficient of variation
-is at most ``--target-cov`` or the budget is spent (:func:`hmc_jax.robust.subset.combine`);
-the manifest says which. The folder is written as the runs go
-(:mod:`hmc_jax.robust.output`: one file per chain-step batch); killed, the same command
-resumes, to the same rows. Every evaluation is a row of ``draws.parquet`` (its
-parameters, standard normal coordinates ``z_NAME``, metrics, margin, ``run``,
-``level``, ``chain``), the failing ones are those with ``passed`` false.
+standard normal space of the dispersions (:mod:`hmc_jax.robust.space`); the engine
+flies batches of ``p0 · N``. Independent runs (seeds ``seed, seed + 1, …``) are added
+until the pooled estimate's coefficient of variation is at most ``--target-cov`` or the
+budget is spent (:func:`hmc_jax.robust.subset.combine`); the manifest says which. The
+runs go several at a time (:mod:`hmc_jax.robust.lockstep`): a batch holds the next chain
+step of each run in flight and, where room is left (a plateau level's few chains), the
+next run's points; the runs pooled and each run's samples are those of one run after
+another. A run started that way and then not needed (``cancelled`` in the manifest) is
+stopped; its rows stay (``run`` beyond the pooled ones), it is not pooled. The folder
+is written as the runs go (:mod:`hmc_jax.robust.output`: one file per batch); killed,
+the same command resumes, to the same rows. Every evaluation is a row of
+``draws.parquet`` (its parameters, standard normal coordinates ``z_NAME``, metrics,
+margin, ``run``, ``level``, ``chain``), in evaluation order; the failing ones are those
+with ``passed`` false.
 
 The rows are not a random sample of the dispersions (the chains concentrate near the
 failure domain): their pass rate is not a probability; the estimate is.
@@ -30,7 +35,7 @@ import pandas as pd
 
 from ..errors import CampaignError
 from ..study import Study, loads, read_text
-from . import output, subset
+from . import lockstep, output, subset
 from .evaluate import Evaluator
 from .space import Space
 
@@ -104,43 +109,36 @@ def _rare(out, study, study_path, space, ident, target_cov, n, p0, budget, seed,
         bar = tqdm(unit="sim", file=sys.stderr, desc=f"{study.study.name} subset simulation")
     ev = Evaluator(study, seed, chains, progress=bar, store=out / output.CHUNKS)
     t0 = time.perf_counter()
-    runs, frames = [], []
-    while True:
-        left = budget - ev.count
-        if left < n:
-            break
-        calls: list[pd.DataFrame] = []
+    frames: list[pd.DataFrame] = []
 
-        def g(z):
-            rows = ev(space.from_normal(z))
-            for j, name in enumerate(space.names):
-                rows[f"z_{name}"] = np.asarray(z)[:, j]
-            calls.append(rows)
-            return rows["margin"].to_numpy(float)
-
-        res = subset.subset_simulation(g, space.d, n_per_level=n, p0=p0,
-                                       seed=seed + len(runs), max_levels=max_levels,
-                                       budget=left)
-        rows = pd.concat(calls, ignore_index=True)
-        if len(rows) != res.evaluations or not np.array_equal(
-                rows[[f"z_{m}" for m in space.names]].to_numpy(), res.z):
-            raise RuntimeError("subset simulation: rows and evaluations disagree")  # a bug
-        rows.insert(2, "run", len(runs))
-        rows.insert(3, "level", res.level)
-        rows.insert(4, "chain", res.chain)
+    def g(z, run, level, chain):
+        """One engine batch: the points of the runs in flight (robust.lockstep)."""
+        rows = ev(space.from_normal(z))
+        for j, name in enumerate(space.names):
+            rows[f"z_{name}"] = z[:, j]
+        rows.insert(2, "run", run)
+        rows.insert(3, "level", level)
+        rows.insert(4, "chain", chain)
         frames.append(rows)
-        runs.append(res)
-        pooled = subset.combine([r for r in runs if r.converged]) if any(
-            r.converged for r in runs) else (math.nan, math.inf, (math.nan, math.nan))
-        if pooled[1] <= target_cov:
-            break
-        if not res.converged:
-            break  # a run that could not reach the failure domain: more runs won't either
+        return rows["margin"].to_numpy(float)
+
+    # runs seed, seed + 1, … until the pooled CoV reaches the target (or a run stops
+    # short, or the budget), several in flight so that a plateau level's batches are full
+    pool = lockstep.run_pooled(g, space.d, batch=chains, n_per_level=n, p0=p0, seed=seed,
+                               max_levels=max_levels, budget=budget, target_cov=target_cov)
+    runs = list(pool.runs)
     if bar is not None:
         bar.close()
     if not runs:
         raise CampaignError(f"--budget = {budget!r}: too small for one level")  # unreachable
     rows = pd.concat(frames, ignore_index=True)
+    zs, of = rows[[f"z_{m}" for m in space.names]].to_numpy(), rows["run"].to_numpy()
+    for k, r in enumerate(runs):
+        mine = of == k
+        if not (np.array_equal(zs[mine], r.z) and np.array_equal(
+                rows["level"].to_numpy()[mine], r.level) and np.array_equal(
+                rows["chain"].to_numpy()[mine], r.chain)):
+            raise RuntimeError("subset simulation: rows and evaluations disagree")  # a bug
     done = [r for r in runs if r.converged]
     p, cov, ci = subset.combine(done) if done else (math.nan, math.inf, (math.nan, math.nan))
     manifest = {
@@ -152,6 +150,9 @@ def _rare(out, study, study_path, space, ident, target_cov, n, p0, budget, seed,
                  "per_level": n, "p0": p0, "budget": budget, "evaluations": len(rows),
                  "failing": int((~rows["passed"]).sum()), "space": list(space.names),
                  "seconds": time.perf_counter() - t0, "simulated": ev.flown,
+                 "batches": pool.batches,
+                 "cancelled": [{"run": len(runs) + i, "seed": seed + len(runs) + i,
+                                "evaluations": e} for i, e in enumerate(pool.cancelled)],
                  "runs": [{"seed": seed + k, "probability": r.probability, "cov": r.cov,
                            "interval": list(r.interval), "evaluations": r.evaluations,
                            "converged": r.converged, "stopped": r.stopped,

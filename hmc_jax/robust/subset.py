@@ -27,6 +27,13 @@ g(candidate) ≤ b_j, otherwise the chain repeats z. A candidate equal to z (eve
 component kept at z_i) is not evaluated. All chains take their step together, so one
 step is one call of g on at most Nc points.
 
+A run as a generator (``subset_run``): the run above, with every call of g replaced by a
+``yield`` of the points (an ``Ask``) and the values sent back. ``subset_simulation``
+drives it with g; :mod:`hmc_jax.robust.lockstep` drives several runs at once and
+evaluates their asks together in engine batches. The random stream and every decision
+depend only on the seed and the values sent, so a run gives the same samples, thresholds
+and estimate however its asks are grouped.
+
 Coefficient of variation (§5): the factor P_j estimated at level j has
 
     δ_j² = (1 - P_j) / (P_j N) · (1 + γ_j),
@@ -64,7 +71,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable, Generator, Sequence
 
 import numpy as np
 
@@ -129,6 +136,21 @@ class SubsetResult:
     stopped: str
 
 
+@dataclass(frozen=True)
+class Ask:
+    """The points a run needs g at before it can go on (one call of g in
+    ``subset_simulation``); no points while the run waits for a budget answer.
+
+    z:     (k, d) the points, a copy the consumer may keep
+    level: the level they are generated for (0: the plain samples)
+    chain: (k,) int, each point's Markov chain within that level (-1 at level 0)
+    """
+
+    z: np.ndarray
+    level: int
+    chain: np.ndarray
+
+
 def subset_simulation(g: Callable[[np.ndarray], np.ndarray], d: int, *,
                       n_per_level: int = 1000, p0: float = 0.1, seed: int = 0,
                       max_levels: int = 20, proposal_scale: float = 1.0,
@@ -145,15 +167,45 @@ def subset_simulation(g: Callable[[np.ndarray], np.ndarray], d: int, *,
     budget:         at most this many evaluations of g (at least N); a level that
                     could exceed it is not started
     """
-    n, n_chains, chain_length = _check(d, n_per_level, p0, max_levels, proposal_scale,
-                                       budget)
+    _check(d, n_per_level, p0, max_levels, proposal_scale, budget)
+    afford = None if budget is None else (lambda count, cost: count + cost <= budget)
+    run = subset_run(d, n_per_level=n_per_level, p0=p0, seed=seed, max_levels=max_levels,
+                     proposal_scale=proposal_scale, afford=afford)
+    ask = next(run)
+    while True:
+        try:
+            ask = run.send(g(ask.z))
+        except StopIteration as stop:
+            return stop.value
+
+
+def subset_run(d: int, *, n_per_level: int = 1000, p0: float = 0.1, seed: int = 0,
+               max_levels: int = 20, proposal_scale: float = 1.0,
+               afford: Callable[[int, int], bool | None] | None = None
+               ) -> Generator[Ask, np.ndarray, SubsetResult]:
+    """``subset_simulation`` as a generator: it yields an ``Ask``, is sent g at its
+    points (an (k,) array, raw: nan allowed), and returns the ``SubsetResult``.
+
+    afford: ``afford(count, cost)``, asked before each level after the first, with the
+            run's evaluations so far and the most the level can take, m·(⌈N/m⌉ - 1)
+            (≤ N - 1): True starts the level, False stops the run (``"budget"``), None
+            (not known yet) makes the run yield an ``Ask`` with no points and ask again
+            when sent anything. None: no limit.
+    The other arguments as ``subset_simulation``'s, checked here.
+    """
+    n, _, _ = _check(d, n_per_level, p0, max_levels, proposal_scale, None)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed = {seed!r}: must be a non-negative integer")
+    return _run(d, n, p0, seed, max_levels, proposal_scale, afford)
+
+
+def _run(d, n, p0, seed, max_levels, proposal_scale, afford):
+    """The body of ``subset_run`` (a generator; its arguments checked)."""
     rng = np.random.Generator(np.random.PCG64(seed))
     log = _Log()
 
     z = rng.standard_normal((n, d))
-    values = log.call(g, z, level=0, chain=np.full(n, -1))
+    values = yield from log.ask(z, level=0, chain=np.full(n, -1))
     evaluations, acceptance, shape = n, math.nan, None
     levels: list[Level] = []
     stopped = "max_levels"
@@ -185,12 +237,15 @@ def subset_simulation(g: Callable[[np.ndarray], np.ndarray], d: int, *,
             break
         m = int(hits.sum())
         length = -(-n // m)  # ceil(N / m): every chain as long, about N new samples
-        if budget is not None and log.count + m * (length - 1) > budget:
-            stopped = "budget"
-            break
+        if afford is not None:
+            while (ok := afford(log.count, m * (length - 1))) is None:
+                yield Ask(np.empty((0, d)), j + 1, np.empty(0, dtype=int))
+            if not ok:
+                stopped = "budget"
+                break
         seeds = order[:m]
-        z, values, evaluations, acceptance = _chains(
-            g, z[seeds], values[seeds], b, length, proposal_scale, rng, log, j + 1, strict)
+        z, values, evaluations, acceptance = yield from _chains(
+            z[seeds], values[seeds], b, length, proposal_scale, rng, log, j + 1, strict)
         shape = (m, length)
 
     probability = float(np.prod([lv.probability for lv in levels]))
@@ -232,10 +287,11 @@ def lognormal_interval(p: float, cov: float) -> tuple[float, float]:
     return p * math.exp(-half), p * math.exp(half)
 
 
-def _chains(g, seeds_z, seeds_g, b, chain_length, scale, rng, log, level, strict=False):
+def _chains(seeds_z, seeds_g, b, chain_length, scale, rng, log, level, strict=False):
     """Run the Nc chains of the next level from their seeds, all chains one step at a
-    time; return its samples (chain-major: chain c's states are rows c·Ns … c·Ns+Ns-1),
-    their g, the evaluations spent and the acceptance rate."""
+    time (a generator: one ``Ask`` per step); return its samples (chain-major: chain
+    c's states are rows c·Ns … c·Ns+Ns-1), their g, the evaluations spent and the
+    acceptance rate."""
     n_chains, d = seeds_z.shape
     cur_z, cur_g = seeds_z.copy(), seeds_g.copy()
     out_z = np.empty((n_chains, chain_length, d))
@@ -249,7 +305,7 @@ def _chains(g, seeds_z, seeds_g, b, chain_length, scale, rng, log, level, strict
         candidate = np.where(keep, xi, cur_z)
         changed = np.flatnonzero(keep.any(axis=1))
         if changed.size:
-            g_new = log.call(g, candidate[changed], level=level, chain=changed)
+            g_new = yield from log.ask(candidate[changed], level=level, chain=changed)
             ok = g_new < b if strict else g_new <= b
             cur_z[changed[ok]], cur_g[changed[ok]] = candidate[changed[ok]], g_new[ok]
             moves += int(ok.sum())
@@ -280,9 +336,10 @@ class _Log:
         self.z, self.g, self.level, self.chain, self.batch = [], [], [], [], []
         self.count = 0
 
-    def call(self, g, z: np.ndarray, *, level: int, chain: np.ndarray) -> np.ndarray:
-        """g(z) as recorded, returned with nan read as +inf."""
-        raw = np.asarray(g(z.copy()), dtype=float)
+    def ask(self, z: np.ndarray, *, level: int, chain: np.ndarray):
+        """Yield the ``Ask`` for z, record the values sent back; return them with nan
+        read as +inf (a generator)."""
+        raw = np.asarray((yield Ask(z.copy(), level, np.asarray(chain).copy())), dtype=float)
         if raw.shape != (len(z),):
             raise ValueError(f"g returned shape {raw.shape} for {len(z)} points: "
                              f"must be ({len(z)},), one value per point")
