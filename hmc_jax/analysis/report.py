@@ -420,8 +420,11 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
     ident = pd.DataFrame(summ["identification"])
     worst = pd.DataFrame(summ["worst_draws"])
     status = pd.DataFrame([{"status": k, "draws": v} for k, v in summ["status_counts"].items()])
-    notes = [f"Campaign: {folder} — study {study.study.name!r}, "
-             f"{manifest['identity'].get('draws')} draws, sampler "
+    # a search's or subset simulation's identity has no draw count (known only at its
+    # end): its rows are counted
+    count = (f"{manifest['identity'].get('draws')} draws, sampler" if sampled else
+             f"{len(df)} evaluations, method")
+    notes = [f"Campaign: {folder} — study {study.study.name!r}, {count} "
              f"{manifest['identity'].get('sampler')}, seed {manifest['identity'].get('seed')}, "
              f"LMI policy {manifest['identity'].get('resolve')}, git "
              f"{manifest.get('git_revision')}.",
