@@ -201,3 +201,20 @@ def test_each_requirement_rerun_is_a_no_op_and_reports(each, capsys):
     html = (each / "report" / "report.html").read_text()
     assert html.index("Worst case per requirement") < html.index("<figure")
     assert folder.read_manifest(each / "mc")["status"] == "complete"
+
+
+def test_worst_table_reads_a_null_margin_as_minus_inf():
+    """worst-cases.json is strict JSON: a draw that is not ok has margin null, which the
+    table and figure must show as −inf (it showed a blank and drew no bar)."""
+    from hmc_jax.analysis.robust_report import fig_worst_cases
+    w = {"value": 2454.0, "margin": None, "draw": 4, "status": "diverged",
+         "coefficients": {"kxx": -1.0}, "replay": "hmc-jax replay D/mc --draw 4"}
+    res = {"budget_per_requirement": 32, "requirements": [
+        {"requirement": "alpha_tracking", "definition": "x", "plant_independent": False,
+         "decided_by": None, "search": dict(w), "monte_carlo": dict(w), "worst_margin": None,
+         "worst_from": "mc", "holds": False}]}
+    tab = worst_table(res)
+    for c in ("search margin", "MC margin", "worst margin"):
+        assert tab[c].iloc[0] == -math.inf
+    png, cap = fig_worst_cases(res)
+    assert len(png) > 1000 and "−inf" in cap

@@ -199,13 +199,18 @@ def fig_margin_scale_requirements(rows: list[dict]) -> tuple[str, str] | None:
     return png_base64(fig), cap
 
 
+def _json_margin(v) -> float:
+    """A margin read back from JSON, which has no −inf: null is a draw not ok (−inf)."""
+    return -np.inf if v is None else float(v)
+
+
 def fig_worst_cases(result: dict) -> tuple[str, str]:
     """Each requirement's worst own margin found by its search and by the Monte Carlo
     campaign (``hmc-jax search --each-requirement``), side by side."""
     rows = result["requirements"]
-    mc = np.array([r["monte_carlo"]["margin"] for r in rows], float)
-    se = np.array([np.nan if r["search"] is None else r["search"]["margin"] for r in rows],
-                  float)
+    mc = np.array([_json_margin(r["monte_carlo"]["margin"]) for r in rows], float)
+    se = np.array([np.nan if r["search"] is None else _json_margin(r["search"]["margin"])
+                   for r in rows], float)
     floor = _floor(mc, se[np.isfinite(se) | np.isinf(se)])
     y = np.arange(len(rows))
     fig, ax = plt.subplots(figsize=(9, 0.42 * len(rows) + 1.4))
@@ -213,6 +218,9 @@ def fig_worst_cases(result: dict) -> tuple[str, str]:
     ax.barh(y + 0.2, np.where(np.isnan(se), 0.0, np.maximum(se, floor)), 0.4, color="C1",
             label="search of the requirement's own margin")
     for i, r in enumerate(rows):
+        for dy, v in ((-0.2, mc[i]), (0.2, se[i])):
+            if v == -np.inf:  # a draw that is not ok: drawn at the floor, said so
+                ax.text(floor, y[i] + dy, " −inf (not ok)", fontsize=7, va="center")
         if r["plant_independent"]:
             ax.text(0.01, y[i] + 0.2, "plant-independent: not searched", fontsize=7,
                     va="center")
@@ -245,9 +253,9 @@ def worst_table(result: dict) -> pd.DataFrame:
             "plant-independent": ("yes: " + r["decided_by"]["text"]) if r["plant_independent"]
             and r["decided_by"] else ("yes" if r["plant_independent"] else "no"),
             "search worst value": s["value"] if s else None,
-            "search margin": s["margin"] if s else None,
-            "MC worst value": m["value"], "MC margin": m["margin"],
-            "worst margin": r["worst_margin"], "holds": r["holds"],
+            "search margin": _json_margin(s["margin"]) if s else None,
+            "MC worst value": m["value"], "MC margin": _json_margin(m["margin"]),
+            "worst margin": _json_margin(r["worst_margin"]), "holds": r["holds"],
             "coefficients at the worst": ", ".join(f"{k} = {v:.4g}"
                                                    for k, v in w["coefficients"].items()),
             "replay": w["replay"]})
