@@ -168,8 +168,9 @@ def stored_study(out: Path, manifest: dict, error=CampaignError) -> Study:
     return study
 
 
-def chunk_files(out: Path) -> list[Path]:
-    return sorted(p for p in (Path(out) / CHUNKS).glob("draws-*.parquet") if _CHUNK.match(p.name))
+def chunk_files(out: Path, sub: str = CHUNKS) -> list[Path]:
+    """The chunk files of ``out/sub`` (a search keeps its baseline's in another sub-folder)."""
+    return sorted(p for p in (Path(out) / sub).glob("draws-*.parquet") if _CHUNK.match(p.name))
 
 
 def done_draws(out: Path, n: int | None = None, chunk: int | None = None) -> set[int]:
@@ -194,10 +195,10 @@ def done_draws(out: Path, n: int | None = None, chunk: int | None = None) -> set
     return done
 
 
-def done_count(out: Path) -> int:
+def done_count(out: Path, sub: str = CHUNKS) -> int:
     """Draws held by the chunk files, counted from their names only (cheap, unchecked)."""
     k = 0
-    for f in chunk_files(out):
+    for f in chunk_files(out, sub):
         lo, hi = (int(g) for g in _CHUNK.match(f.name).groups())
         k += hi - lo + 1
     return k

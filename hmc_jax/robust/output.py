@@ -50,11 +50,7 @@ def identity(kind: str, study, seed: int, chunk: int, **arguments) -> dict:
 
 def stored_count(out: Path) -> int:
     """Simulations stored in the folder's batch files (names only, cheap)."""
-    k = folder.done_count(out)
-    for f in sorted((Path(out) / BASELINE_CHUNKS).glob("draws-*.parquet")):
-        a, b = f.name[len("draws-"):-len(".parquet")].split("-")
-        k += int(b) - int(a) + 1
-    return k
+    return folder.done_count(out) + folder.done_count(out, BASELINE_CHUNKS)
 
 
 @contextlib.contextmanager
