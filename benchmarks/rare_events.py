@@ -19,7 +19,19 @@ commands (:mod:`hmc_jax.robust.subset`, :mod:`hmc_jax.robust.cmaes`) on it:
 - subset simulation (N = 1000 per level, p0 = 0.1): (a) evaluations until the first
   failing sample; (b) evaluations of independent runs pooled until the CoV ≤ 0.3;
 - search (CMA-ES on g over |u_i| ≤ 4, population 32): (a) evaluations until g < 0; (b)
-  none — a search gives no probability.
+  none — a search gives no probability;
+- FORM (:mod:`hmc_jax.robust.form`, key ``form``): improved HL-RF from u0 = 0 with the
+  exact gradient (−1/√d each), then importance sampling at its design point, batches of
+  100, to a CoV of 0.3: β, Φ(−β), the HL-RF evaluations of g (each with its gradient,
+  every line-search trial counted), the samples, estimate, CoV and interval of the
+  importance sampling, and ``flights`` = HL-RF evaluations + samples. On the study each
+  HL-RF evaluation also carries its forward-mode derivative, a cost measured separately
+  (a flight with its JVPs is not one flight); here the gradient is free. g is linear, so
+  HL-RF is exact after one step and Φ(−β) is the exact p_f; the sampling checks it. Under
+  ``openturns`` (when it imports): ot.FORM (AbdoRackwitz, its default tolerances, from the
+  origin) on the same g as a SymbolicFunction of ot.Normal(d), its β and calls of the
+  optimiser, and ot.ProbabilitySimulationAlgorithm with ImportanceSamplingExperiment at
+  its design point, blocks of 100 to a CoV of 0.3 (seed 0): estimate, CoV, samples.
 
 Study: the real commands' code paths (``run_campaign``, ``run_rare`` with
 ``--target-cov 0.3``, ``run_search --stop-at-failure``) into a temporary folder, the
@@ -118,7 +130,53 @@ def analytic(beta: float, d: int = 10, seed: int = 0) -> dict:
                    "cov_0.3_analytic": math.ceil((1 - p) / (p * TARGET ** 2))},
             "subset": {"first_failure": calls["first"], "cov_0.3": calls["n"],
                        "estimate": est, "cov": cov, "interval": list(ci), "runs": len(runs)},
-            "search": {"first_failure": seen["first"], "cov_0.3": None}}
+            "search": {"first_failure": seen["first"], "cov_0.3": None},
+            "form": form_part(beta, d, seed)}
+
+
+def form_part(beta: float, d: int = 10, seed: int = 0) -> dict:
+    """FORM (improved HL-RF) and importance sampling at its design point on
+    g = β − Σ u_i/√d, and OpenTURNS' FORM and importance sampling beside them (the
+    module docstring)."""
+    from hmc_jax.robust import form
+    g = lambda z: beta - np.asarray(z).sum(axis=1) / math.sqrt(d)  # noqa: E731
+    r = form.hlrf(lambda z: (g(z), np.full(np.shape(z), -1.0 / math.sqrt(d))), d)
+    s = form.importance_sampling(g, r.design_point, n_per_batch=100, target_cov=TARGET,
+                                 seed=seed)
+    out = {"beta": r.beta, "pf_form": r.pf, "converged": r.converged,
+           "iterations": r.iterations, "evaluations_with_gradient": r.evaluations,
+           "is_samples": s.samples, "is_failures": s.failures, "estimate": s.probability,
+           "cov": s.cov, "interval": list(s.interval), "is_converged": s.converged,
+           "flights": r.evaluations + s.samples, "cov_0.3": r.evaluations + s.samples}
+    try:
+        import openturns as ot
+    except ImportError:
+        return out
+    f = ot.SymbolicFunction([f"u{i}" for i in range(d)],
+                            [f"{beta!r}-({'+'.join(f'u{i}' for i in range(d))})/sqrt({d})"])
+    event = ot.ThresholdEvent(ot.CompositeRandomVector(f, ot.RandomVector(ot.Normal(d))),
+                              ot.Less(), 0.0)
+    solver = ot.AbdoRackwitz()
+    solver.setStartingPoint([0.0] * d)
+    algo = ot.FORM(solver, event)
+    algo.run()
+    res = algo.getResult()
+    ot.RandomGenerator.SetSeed(seed)
+    design = res.getStandardSpaceDesignPoint()
+    sim = ot.ProbabilitySimulationAlgorithm(event, ot.ImportanceSamplingExperiment(
+        ot.Normal(design, ot.Point([1.0] * d), ot.CorrelationMatrix(d))))
+    sim.setBlockSize(100)
+    sim.setMaximumOuterSampling(100_000)
+    sim.setMaximumCoefficientOfVariation(TARGET)
+    sim.run()
+    sr = sim.getResult()
+    out["openturns"] = {
+        "version": ot.__version__, "beta": res.getHasoferReliabilityIndex(),
+        "pf_form": res.getEventProbability(),
+        "form_calls": res.getOptimizationResult().getCallsNumber(),
+        "is_estimate": sr.getProbabilityEstimate(), "is_cov": sr.getCoefficientOfVariation(),
+        "is_samples": sr.getOuterSampling() * sr.getBlockSize()}
+    return out
 
 
 def study_part(study: Path, mc_draws: int, per_level: int, population: int,

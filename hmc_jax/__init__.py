@@ -3,7 +3,7 @@ for hypersonic reentry vehicles (Zhang, Sun & Pan 2017; docs/paper-reading.md).
 
 Sub-packages, in the order data flows through them: study → models → lmi → loops →
 campaign → analysis → robust → cli. Each imports only stages before it (plus
-``errors``, ``enums``, ``files``, ``interrupt``), with one exception: ``study`` reads the
+``errors``, ``enums``, ``files``, ``interrupt``, ``safe``), with one exception: ``study`` reads the
 two constant tables of ``models`` (``channels``, ``params``) it validates against, and
 ``models`` and ``lmi`` import no stage. Each package's docstring says what it may import;
 tests/test_layers.py checks it and this map against the tree.
@@ -53,7 +53,8 @@ tests/test_layers.py checks it and this map against the tree.
     ``worst`` the worst case of every requirement · ``output`` their resumable folders
 - ``runner``, ``cli``  the ``hmc-jax run`` writer and the command line on top
 - ``errors`` every exception · ``enums`` statuses as data under jit · ``files``
-  atomic writes · ``interrupt`` Ctrl-C and SIGTERM
+  atomic writes · ``interrupt`` Ctrl-C and SIGTERM · ``safe`` square roots,
+  norms and divisions with finite derivatives where a mask drops them
 """
 __version__ = "0.1.0"
 

@@ -17,8 +17,9 @@ import hmc_jax
 
 ROOT = Path(hmc_jax.__file__).parent
 PIPELINE = ("study", "models", "lmi", "loops", "campaign", "analysis", "robust", "cli")
-#: modules every stage may use: exceptions, status enumerations, atomic writes, signals
-COMMON = {"errors", "enums", "files", "interrupt", "__version__"}
+#: modules every stage may use: exceptions, status enumerations, atomic writes, signals,
+#: NaN-safe elementary functions
+COMMON = {"errors", "enums", "files", "interrupt", "safe", "__version__"}
 #: what each stage imports beyond COMMON (the docstrings say the same)
 ALLOWED = {
     "study": {"models.channels", "models.params"},

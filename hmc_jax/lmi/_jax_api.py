@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _jax_basis, _jax_ipm
+from ._jax_implicit import check_tangent, implicit_point
 from ._jax_ipm import IPMConfig
 from ._jax_linalg import min_eig, pd_verdict, spd_solve
 from ._jax_problem import (
@@ -48,11 +49,16 @@ class JaxConfig(NamedTuple):
     """Static settings of the JAX backend (hashable).
 
     ``ipm``: the interior-point settings (:class:`IPMConfig`: iteration budget, margin,
-    tolerances, loop kind). ``x_floor``: floor on the state scale ``s``.
+    tolerances, loop kind). ``x_floor``: floor on the state scale ``s``. ``tangent``:
+    what ``jax.jvp`` differentiates, ``"implicit"`` (the returned point as a function
+    of this step's data, by the implicit function theorem on the central path,
+    :mod:`hmc_jax.lmi._jax_implicit`; the iterations see no tangent) or
+    ``"iterations"`` (through every interior-point iteration and the warm start).
     """
 
     ipm: IPMConfig = IPMConfig()
     x_floor: float = X_FLOOR
+    tangent: str = "implicit"
 
 
 class WarmStart(NamedTuple):
@@ -246,6 +252,8 @@ def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig())
     incoming ``warm`` is passed on unchanged.
     """
     ic = config.ipm
+    check_tangent(config.tangent, "JaxConfig.tangent")
+    implicit = config.tangent == "implicit"
     st = structure(problem)
     data, s, w = normalise(problem, config.x_floor)
     groups, _ = affine_blocks(st, data, ic.margin)
@@ -253,11 +261,18 @@ def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig())
     v0, is_warm = _warm_point(st, problem, warm, s, w)
     Z0 = _rescale_dual(groups, warm.Z, jnp.where(is_warm, warm.s, s) / s)
     Z_ok = is_warm & jnp.all(jnp.stack([jnp.all(jnp.isfinite(Zi)) for Zi in Z0]))
+    # implicit: the iterations run on values without tangents (no derivative of the
+    # solver's path is formed); the point's tangent is added after (_jax_implicit)
+    cut = jax.lax.stop_gradient if implicit else (lambda t: t)
+    g_run = cut(groups)
+    v0, Z0 = cut((v0, Z0))
     state = _jax_ipm.run(
-        groups, _jax_ipm.init_state(groups, v0, is_warm, Z0, Z_ok, ic, st.a_index),
+        g_run, _jax_ipm.init_state(g_run, v0, is_warm, Z0, Z_ok, ic, st.a_index),
         ic, nu, st.a_index, plan=_jax_basis.flat_plan(st))
 
     v = state.v
+    if implicit:
+        v = implicit_point(st, ic.margin, st.a_index, ic.unroll, data, v, state.S, state.Z)
     _, _, _, rel_p, _, rel_gap = _jax_ipm.residuals(groups, state, st.a_index)
     found = rel_p <= 10.0 * ic.feas_tol  # R_p ≈ 0: F(v) = S ≻ 0
     # The certificate decision: Cholesky pivots of every LMI matrix (no margin) and of

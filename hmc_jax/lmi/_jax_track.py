@@ -54,6 +54,7 @@ from . import _jax_ipm as ipm
 from . import _kernel
 from ._jax_api import (WarmStart, _dep_rows, _normalised_point, _rescale_dual_by,
                        _scales_of)
+from ._jax_implicit import check_tangent, implicit_point
 from ._jax_linalg import cholesky, pd_verdict, spd_solve, tril_inverse
 from ._jax_problem import (JaxProblem, affine_blocks, barrier_parameter, evaluate,
                            structure, unpack, normalise)
@@ -85,6 +86,11 @@ class TrackConfig(NamedTuple):
             kernel is available, else JAX). Both compute the same step to rounding; the
             derivative (``jax.jvp``) is always the JAX step's.
         threads: the kernel's threads (0: as many as XLA's intra-op pool).
+        tangent: what ``jax.jvp`` differentiates: ``"implicit"`` (the iterate as the
+            central point of this step's data, :mod:`hmc_jax.lmi._jax_implicit`; the
+            carried state and the Newton steps see no tangent, so neither the kernel
+            nor the steps are differentiated) or ``"iterations"`` (the Newton steps
+            themselves, from the carried iterate).
     """
 
     iterations: int = 1
@@ -98,6 +104,7 @@ class TrackConfig(NamedTuple):
     min_step: float = 0.5
     kernel: str = "auto"
     threads: int = 0
+    tangent: str = "implicit"
 
 
 class TrackState(NamedTuple):
@@ -347,24 +354,37 @@ def step(problem: JaxProblem, state: TrackState, config: TrackConfig = TrackConf
     healthy (a factorisation failed or a value became non-finite): the iterate is then
     not moved, and the caller re-solves from scratch.
     """
+    check_tangent(config.tangent, "TrackConfig.tangent")
+    implicit = config.tangent == "implicit"
+    # implicit: the carried state and the Newton steps see no tangent (the kernel is
+    # not differentiated); the iterate's tangent is added after (_jax_implicit)
+    cut = jax.lax.stop_gradient if implicit else (lambda t: t)
     st = structure(problem)
     data, s, w = normalise(problem, config.x_floor)
-    v = _normalised_point(st, problem, state.Q, state.Y, state.a, state.X0, s, w)
+    state = cut(state)
+    v = cut(_normalised_point(st, problem, state.Q, state.Y, state.a, state.X0, s, w))
     healthy = state.valid & jnp.all(jnp.isfinite(v))
+    rho = cut(state.s / s)
     if config.iterations > 0 and use_kernel(config):
         # the basis gathered straight into the kernel's flat layout (no dense groups,
         # no transpose or concatenate: docs/engine.md, "The CPU kernel")
         F0f, vals, fp = _jax_basis.gather_flat(st, data, config.margin)
-        S, Z = _rescaled_dep(_dep_flat(vals, fp), state.S, state.Z, state.s / s)
+        F0f, vals = cut((F0f, vals))
+        S, Z = _rescaled_dep(_dep_flat(vals, fp), state.S, state.Z, rho)
         v, S, Z, healthy, steps, pivots, gap, rp2 = _kernel_iterate(
             F0f, vals, fp, v, S, Z, healthy, config.iterations, st.a_index, config)
         f0 = jnp.sqrt(jnp.sum(F0f ** 2))
+        blocks = S, Z
     else:
         groups, _ = affine_blocks(st, data, config.margin)
-        S, Z = _rescaled(groups, state.S, state.Z, state.s / s)
+        g_run = cut(groups)
+        S, Z = _rescaled(g_run, state.S, state.Z, rho)
         v, S, Z, healthy, steps, pivots, gap, rp2 = _checked_jax(
-            groups, v, S, Z, healthy, config.iterations, st.a_index, config)
-        f0 = jnp.sqrt(sum(jnp.sum(g.F0 ** 2) for g in groups))
+            g_run, v, S, Z, healthy, config.iterations, st.a_index, config)
+        f0 = jnp.sqrt(sum(jnp.sum(g.F0 ** 2) for g in g_run))
+        blocks = S, Z
+    if implicit:
+        v = implicit_point(st, config.margin, st.a_index, config.unroll, data, v, *blocks)
     Qn, Yn, an, Xn = unpack(st, v)
     K, okK = spd_solve(Qn, Yn, config.unroll)
     certified = healthy & pivots & okK & jnp.all(jnp.isfinite(K))

@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import safe
 from ._blocks import LMIData
 
 #: Floor on the state scale ``s`` (used when ``x == 0`` and there is no disturbance).
@@ -72,7 +73,10 @@ def scales(prob, x_floor: float = X_FLOOR, *, xp=np, spectral_norm=_spectral_nor
     ``spectral_norm(W) = ‖W‖₂`` (the JAX backend passes a plain-jnp Jacobi version).
     """
     w = xp.maximum(spectral_norm(prob.Wx), spectral_norm(prob.Wu))
-    s = xp.maximum(xp.sqrt(xp.sum(prob.x ** 2)), x_floor)
+    # ‖x‖ with a zero derivative at x = 0 under jnp (hmc_jax.safe): the state is
+    # exactly 0 in a channel at rest (β at the start), where √ would give a NaN tangent
+    norm = safe.norm(prob.x) if xp is not np else xp.sqrt(xp.sum(prob.x ** 2))
+    s = xp.maximum(norm, x_floor)
     if prob.Bd is not None:
         s = xp.maximum(s, prob.gamma / w * xp.sqrt(prob.dmax))
     return s, w

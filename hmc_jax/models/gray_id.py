@@ -68,6 +68,7 @@ from jax import lax
 
 from ._lstsq import (back_substitute, cholesky_inverse_trace_entries, cholesky_solve_entries,
                      equilibrate, householder_triangularize, triangular_cond)
+from .. import safe
 from ..enums import Flags
 from ..errors import GrayIdInputError  # noqa: F401  (raised below, importable here)
 from .channels import PARAM_NAMES  # noqa: F401  (θ's entries, defined with the channels)
@@ -401,8 +402,9 @@ def identify_moments(m: Moments, prior: Prior, config: IdentifierConfig) -> Esti
     # the whole solve into few kernels (see _lstsq's note on the unrolled Cholesky).
     g = [[G[i, j] for j in range(7)] for i in range(7)]
     d = [g[i][i] for i in range(7)]
-    rms_D = jnp.sqrt(d[6] / rows)
-    rms_B = jnp.sqrt(sum(d[:6]) / (6 * rows))
+    # safe square roots: an empty window (all zeros before it fills) has d = 0
+    rms_D = safe.sqrt(d[6] / rows)
+    rms_B = safe.sqrt(sum(d[:6]) / (6 * rows))
     unit = jnp.maximum(jnp.maximum(rms_D, eps * rms_B), tiny)
     pos = [d[i] > 0 for i in free]
     rnorm = [jnp.where(ok, lax.rsqrt(jnp.where(ok, d[i], 1.0)), 1.0)  # 1/‖B_i‖ (0 → 1)
@@ -417,7 +419,7 @@ def identify_moments(m: Moments, prior: Prior, config: IdentifierConfig) -> Esti
 
     tol = nf * eps
     tr_inv, regular = cholesky_inverse_trace_entries(C, tol)
-    cond = jnp.where(regular, jnp.sqrt(sum(C[a][a] for a in range(nf)) * tr_inv), jnp.inf)
+    cond = jnp.where(regular, safe.sqrt(sum(C[a][a] for a in range(nf)) * tr_inv), jnp.inf)
     Cr = [[C[a][b] + p2[a] if a == b else C[a][b] for b in range(nf)] for a in range(nf)]
     z, _ = cholesky_solve_entries(Cr, rhs, tol)
     # δ as a sum of one-hot rows, not a stack: each δ_i (a division) is then computed

@@ -1,0 +1,92 @@
+"""The derivative of an LMI step's point with respect to its data, by the implicit
+function theorem on the central-path equations (not through the solver's iterations).
+
+The point ``v`` an LMI step returns (a converged solve's final iterate, or the tracking
+iterate after its Newton steps) lies on, or next to, the central path of this step's
+problem: with ``F(v; d) = F₀(d) + Σ_j v_j F_j(d)`` (the affine basis, ``d`` the
+normalised data) and the barrier level ``μ = tr(S Z)/ν`` of the point,
+
+    F(v; d) − S = 0,    𝒜*(Z; d) = c,    S Z = μ I      (HKM-symmetrised).
+
+At a point ``w = (v, S, Z)`` that satisfies them, the implicit function theorem gives
+``dv/dd = −J⁻¹ ∂r/∂d``, which is what the Newton direction ``Δv(w; d)`` of those
+equations (the step :func:`hmc_jax.lmi._jax_track._newton` takes: Schur complement
+``M dv = μ𝒜*(S⁻¹) − c − 𝒜*(S⁻¹ R_p Z)``) has as its derivative in ``d`` with ``w``
+held fixed: ``∂Δv/∂d = −J⁻¹ ∂r/∂d − (∂J⁻¹/∂d)·r`` and ``r = 0``. So
+:func:`implicit_point` returns ``v`` itself, and under ``jax.jvp`` the tangent
+``∂Δv/∂d · ḋ`` (the tangents of ``v``, ``S``, ``Z`` coming in are ignored: the point is
+a function of this step's data alone, not of where the solver started).
+
+Why not differentiate the iterations (``tangent="iterations"``, kept for comparison and
+tests): the iterates depend on the solver's start point (a warm start, the carried
+tracking iterate) and on discrete choices (step lengths, iteration counts), and in the
+closed loop those derivatives compound over steps. Measured on tests/data/mc_tiny.toml
+under ``tracking`` (4 draws, tangent along kyy): the tangents of the carried duals grew
+to 1e11 within 12 steps and d α-error/d kyy reached 1e5 rad per unit, where central
+differences give 1e-4 (docs/derivatives.md). For one solve in isolation both agree with
+finite differences to a few per cent (the table there); in the loop only this one is
+stable.
+
+At a point off the path (``r ≠ 0``, e.g. a solve stopped by its budget) the tangent is
+that of the Newton direction there, an approximation of the nearby central point's; a
+point whose blocks do not factor gets a zero tangent (its gain is not used: such a step
+is not certified).
+"""
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from . import _jax_ipm as ipm
+from ._jax_problem import affine_blocks
+
+#: ``JaxConfig.tangent`` / ``TrackConfig.tangent``: how ``jax.jvp`` sees an LMI step.
+TANGENTS = ("implicit", "iterations")
+
+
+def check_tangent(tangent: str, where: str) -> None:
+    if tangent not in TANGENTS:
+        raise ValueError(f"{where} = {tangent!r}: must be one of {', '.join(TANGENTS)}")
+
+
+def direction(groups, v, S, Z, mu, a_index: int, unroll: bool):
+    """``(Δv, ok)``: the HKM Newton direction towards ``S Z = μ I`` at ``(v, S, Z)`` on
+    the data ``groups`` (``_jax_track._newton``'s ``dv``), and whether ``S`` and the
+    Schur complement factored."""
+    c = ipm._e(v.shape[0], a_index, v.dtype)
+    Rp = tuple(Fi - Si for Fi, Si in zip(ipm._ev(groups, v), S))
+    fac, okS = ipm._inv_factors(S, unroll)
+    LiS = [f[0] for f in fac]
+    Sinv = [f[1] for f in fac]
+    solve, okM = ipm._chol_solver(ipm._schur(groups, LiS, Z), unroll)
+    rhs = (mu * ipm._adj(groups, Sinv) - c
+           - ipm._adj(groups, tuple(Si @ R @ Zi for Si, R, Zi in zip(Sinv, Rp, Z))))
+    return solve(rhs), okS & okM
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
+def implicit_point(st, margin: float, a_index: int, unroll: bool, data, v, S, Z):
+    """``v`` (module docstring: its tangent is the central point's, by the implicit
+    function theorem). ``data``: this step's normalised ``LMIData``; ``S``, ``Z``: the
+    point's slack and dual blocks, per group of ``affine_blocks``."""
+    return v
+
+
+@implicit_point.defjvp
+def _implicit_point_jvp(st, margin, a_index, unroll, primals, tangents):
+    data, v, S, Z = primals
+    v, S, Z = jax.lax.stop_gradient((v, S, Z))
+    mu = ipm._tr(S, Z) / sum(Si.shape[0] * Si.shape[1] for Si in S)
+
+    def dv_of(d):
+        groups, _ = affine_blocks(st, d, margin)
+        return direction(groups, v, S, Z, mu, a_index, unroll)
+
+    (_, ok), (t, _) = jax.jvp(dv_of, (data,), (tangents[0],))
+    ok = ok & jnp.all(jnp.isfinite(t))
+    return v, jnp.where(ok, t, 0.0)
+
+
+__all__ = ["TANGENTS", "check_tangent", "direction", "implicit_point"]
