@@ -63,12 +63,15 @@ from ..study import Study, load
 
 MANIFEST, STUDY, TABLE, LOCK = "manifest.json", "study.toml", "draws.parquet", ".lock"
 CHUNKS, TRAJECTORIES = "chunks", "trajectories"
+#: ``--gradients``: per-chunk derivative rows (written before the chunk's draws file, so a
+#: stored chunk always has them) and the whole table (:mod:`hmc_jax.campaign.gradients`)
+GRADIENT_CHUNKS, GRADIENTS = "chunks-gradients", "gradients.parquet"
 _CHUNK = re.compile(r"^draws-(\d{6,})-(\d{6,})\.parquet$")
 
 
-def chunk_path(out: Path, ids) -> Path:
+def chunk_path(out: Path, ids, sub: str = CHUNKS) -> Path:
     """File of the finished chunk holding draws ``ids`` (first..last)."""
-    return Path(out) / CHUNKS / f"draws-{ids[0]:06d}-{ids[-1]:06d}.parquet"
+    return Path(out) / sub / f"draws-{ids[0]:06d}-{ids[-1]:06d}.parquet"
 
 
 def trajectory_path(out: Path, i: int) -> Path:
@@ -296,14 +299,14 @@ def open_campaign(out: Path, ident: dict, study_text: str, command: str,
     out.mkdir(parents=True, exist_ok=True)
     try:
         with lock(out, command):
-            for d in (out, out / CHUNKS, out / TRAJECTORIES):
+            for d in (out, out / CHUNKS, out / TRAJECTORIES, out / GRADIENT_CHUNKS):
                 remove_stale_temporaries(d)
             old = read_manifest(out)
             if old is None:
                 _refuse_foreign(out)
                 done: set[int] = set()
             else:
-                _check_identity(out, old["identity"], ident, flags, what)
+                check_identity(out, old["identity"], ident, flags, what)
                 done = done_draws(out, ident.get("draws"), ident["chunk"])
             if old is None:
                 write_json(out / MANIFEST, {"identity": ident, "status": "created",
@@ -328,8 +331,10 @@ def _refuse_foreign(out: Path) -> None:
                             "choose a new or empty folder")
 
 
-def _check_identity(out: Path, old: dict, ident: dict, flags: dict | None = None,
-                    what: str = "campaign") -> None:
+def check_identity(out: Path, old: dict, ident: dict, flags: dict | None = None,
+                   what: str = "campaign") -> None:
+    """CampaignError naming every key (by its flag) where the folder's identity ``old``
+    differs from this run's ``ident``."""
     keys = list(ident) + [k for k in old if k not in ident]
     diff = {k: (old.get(k), ident.get(k)) for k in keys if old.get(k) != ident.get(k)}
     if diff:

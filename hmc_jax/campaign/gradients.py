@@ -183,5 +183,16 @@ def gradient_rows(study: Study, setup: EngineSetup, table: pd.DataFrame,
     return out
 
 
-__all__ = ["NOT_DIFFERENTIABLE", "check_differentiable", "with_values", "jacobian",
+def failed_rows(study: Study, ids: Sequence[int], error: str) -> pd.DataFrame:
+    """Gradient rows of a chunk whose derivative program raised: NaN, with ``error``."""
+    names, reqs = study.dispersions.random_names(), [r.name for r in requirements(study)]
+    out = pd.DataFrame({"draw": np.repeat(np.asarray(ids, np.int64), len(reqs)),
+                        "requirement": np.tile(reqs, len(ids))})
+    for name in names:
+        out[name] = np.nan
+    out["error"] = error
+    return out
+
+
+__all__ = ["NOT_DIFFERENTIABLE", "failed_rows", "check_differentiable", "with_values", "jacobian",
            "gradient_rows"]

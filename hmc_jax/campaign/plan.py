@@ -126,7 +126,7 @@ def _setup(study_text: str, size: int) -> tuple[_Programs, bool]:
 
 def run_chunk_task(study_text: str, seed: int, draws: int, ids: Sequence[int], size: int,
                    compile_cache: str | None = None, trajectories: Sequence[int] = (),
-                   rows: bool = True) -> dict:
+                   rows: bool = True, gradients: bool = False) -> dict:
     """The rows of draws ``ids`` of the campaign (study text, seed, draws), as data, and
     the per-step trajectories of the draws ``trajectories`` among them.
 
@@ -136,7 +136,11 @@ def run_chunk_task(study_text: str, seed: int, draws: int, ids: Sequence[int], s
     "first_in_process"}``: ``first_in_process`` marks the task that paid this process's
     compile (or its load from the persistent cache). A chunk whose engine run raises is
     rows with status ``error`` (:func:`hmc_jax.campaign.chunks.run_chunk`), and a
-    trajectory that cannot be computed is a message, not an exception.
+    trajectory that cannot be computed is a message, not an exception. With
+    ``gradients`` (and ``rows``) also ``"gradients"``: the chunk's derivative rows
+    (:func:`hmc_jax.campaign.gradients.gradient_rows`, the same padded batch run by the
+    forward-mode program; NaN with the exception in ``error`` if it raises) and
+    ``"gradient_seconds"``.
     """
     from . import chunks
     from .draws import sample
@@ -148,6 +152,15 @@ def run_chunk_task(study_text: str, seed: int, draws: int, ids: Sequence[int], s
     out = None
     if rows:
         out = chunks.run_chunk(study, table, ids, size, seed, prog.setup)
+    grads, grad_s = None, 0.0
+    if rows and gradients:
+        from . import gradients as _grad
+        t1 = time.perf_counter()
+        try:
+            grads = _grad.gradient_rows(study, prog.setup, table, ids, size, seed)
+        except Exception as exc:  # noqa: BLE001 - a failed derivative is data, as a chunk is
+            grads = _grad.failed_rows(study, ids, f"{type(exc).__name__}: {exc}")
+        grad_s = time.perf_counter() - t1
     traj, errors = {}, {}
     mine = set(ids)
     want = [int(i) for i in trajectories if i in mine]
@@ -158,7 +171,8 @@ def run_chunk_task(study_text: str, seed: int, draws: int, ids: Sequence[int], s
             traj = chunks.run_trajectories(study, table, ids, size, seed, want, prog.record)
         except Exception as exc:  # noqa: BLE001 - a failed recording is data, as a chunk is
             errors = {i: f"{type(exc).__name__}: {exc}" for i in want}
-    return {"ids": ids, "rows": out, "trajectories": traj, "trajectory_errors": errors,
+    return {"ids": ids, "rows": out, "gradients": grads, "gradient_seconds": grad_s,
+            "trajectories": traj, "trajectory_errors": errors,
             "worker": _worker_name(), "host": socket.gethostname(), "pid": os.getpid(),
             "seconds": time.perf_counter() - t0, "first_in_process": first}
 

@@ -77,7 +77,7 @@ def run_campaign(study_path: str | Path, out: str | Path, *, draws: int | None =
                  chunk: int | None = None, seed: int | None = None,
                  trajectories: Sequence[int] = (), progress: bool = True,
                  workers: int | None = None, scheduler: str | None = None, client=None,
-                 compile_cache: str | Path | None = None) -> Path:
+                 compile_cache: str | Path | None = None, gradients: bool = False) -> Path:
     """Run (or resume) a campaign; returns the path of ``draws.parquet``.
 
     Chunks run in this process (default), on ``workers`` Dask worker processes started
@@ -87,6 +87,11 @@ def run_campaign(study_path: str | Path, out: str | Path, *, draws: int | None =
     this process and in every worker. Bad arguments, an unreachable scheduler, workers
     that run another hmc_jax, a folder of another campaign, a folder in use, damaged
     chunk files: CampaignError before anything is written (:mod:`hmc_jax.campaign.folder`).
+    ``gradients``: also the derivative of every requirement's margin with respect to
+    every dispersed value, per draw, into ``gradients.parquet``
+    (:mod:`hmc_jax.campaign.gradients`); part of the campaign's identity; a study with a
+    dispersion that cannot be differentiated is refused (StudyError) before anything is
+    written.
     """
     study_path, out = Path(study_path), Path(out)
     # read once: the text the tasks parse is the text whose parse is checked here
@@ -94,13 +99,17 @@ def run_campaign(study_path: str | Path, out: str | Path, *, draws: int | None =
     study = loads(text, str(study_path))
     n, size, seed, trajectories = check_arguments(study, draws, chunk, seed, trajectories)
     ident = folder.identity(study, n, seed, study.campaign.sampler, study.lmi.resolve, size)
+    if gradients:
+        from .gradients import check_differentiable
+        check_differentiable(study)
+        ident["gradients"] = True  # only when asked: older folders keep their identity
     cache = None if compile_cache is None else str(Path(compile_cache).resolve())
     with executors.executor(workers, scheduler, client, cache) as ex, \
             folder.open_campaign(out, ident, text, folder.command_line()) as (old, done):
         return _run(_Context(study=study, study_path=study_path, study_text=text, out=out,
                              ident=ident, old=old, done=frozenset(done), plan=Plan(n, size),
                              seed=seed, trajectories=tuple(trajectories), executor=ex,
-                             compile_cache=cache), progress)
+                             compile_cache=cache, gradients=gradients), progress)
 
 
 @dataclass(frozen=True)
@@ -119,6 +128,7 @@ class _Context:
     trajectories: tuple[int, ...]
     executor: object          # executors.InProcess or DaskExecutor
     compile_cache: str | None
+    gradients: bool = False
 
     def task(self, ids: range, rows: bool = True) -> dict:
         """The arguments of :func:`hmc_jax.campaign.plan.run_chunk_task` for chunk ``ids``."""
@@ -126,7 +136,7 @@ class _Context:
                      and not folder.trajectory_path(self.out, i).exists())
         return {"study_text": self.study_text, "seed": self.seed, "draws": self.plan.draws,
                 "ids": list(ids), "size": self.plan.size, "compile_cache": self.compile_cache,
-                "trajectories": want, "rows": rows}
+                "trajectories": want, "rows": rows, "gradients": self.gradients}
 
 
 def _run(ctx: _Context, progress: bool) -> Path:
@@ -165,10 +175,15 @@ def _run(ctx: _Context, progress: bool) -> Path:
         traj_errors.update(res.get("trajectory_errors") or {})
         if res["rows"] is None:  # a stored chunk's trajectories only
             continue
+        if ctx.gradients:  # before the draws file: a stored chunk has its derivatives
+            (out / folder.GRADIENT_CHUNKS).mkdir(exist_ok=True)
+            write_parquet(folder.chunk_path(out, ids, folder.GRADIENT_CHUNKS), res["gradients"])
         write_parquet(folder.chunk_path(out, ids), res["rows"])
         record.append({"first": ids[0], "last": ids[-1], "worker": res["worker"],
                        "host": res["host"], "pid": res["pid"], "seconds": res["seconds"],
-                       "first_in_process": res["first_in_process"]})
+                       "first_in_process": res["first_in_process"],
+                       **({"gradient_seconds": res.get("gradient_seconds")}
+                          if ctx.gradients else {})})
         if bar is not None:
             bar.update(len(ids))
     if bar is not None:
@@ -196,6 +211,13 @@ def _run(ctx: _Context, progress: bool) -> Path:
                         ignore_index=True).sort_values("draw", ignore_index=True)
     if len(allrows) != n or allrows["draw"].duplicated().any():
         raise RuntimeError(f"campaign {out}: {len(allrows)} rows for {n} draws")  # a bug
+    if ctx.gradients:
+        grads = pd.concat([folder.read_parquet(f) for f in
+                           folder.chunk_files(out, folder.GRADIENT_CHUNKS)], ignore_index=True)
+        grads = grads.sort_values(["draw"], kind="stable", ignore_index=True)
+        if set(grads["draw"]) != set(allrows["draw"]):
+            raise RuntimeError(f"campaign {out}: gradient rows do not match the draws")  # a bug
+        write_parquet(out / folder.GRADIENTS, grads)
     write_parquet(out / folder.TABLE, allrows)
     C = len(study.channels)
     channel_steps = n * study.n_steps * C

@@ -272,7 +272,8 @@ def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig())
 
     v = state.v
     if implicit:
-        v = implicit_point(st, ic.margin, st.a_index, ic.unroll, data, v, state.S, state.Z)
+        v = implicit_point(st, ic.margin, st.a_index, ic.unroll, 0.0, data, v, state.S,
+                           state.Z)
     _, _, _, rel_p, _, rel_gap = _jax_ipm.residuals(groups, state, st.a_index)
     found = rel_p <= 10.0 * ic.feas_tol  # R_p ≈ 0: F(v) = S ≻ 0
     # The certificate decision: Cholesky pivots of every LMI matrix (no margin) and of

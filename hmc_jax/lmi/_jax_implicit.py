@@ -51,38 +51,53 @@ def check_tangent(tangent: str, where: str) -> None:
         raise ValueError(f"{where} = {tangent!r}: must be one of {', '.join(TANGENTS)}")
 
 
-def direction(groups, v, S, Z, mu, a_index: int, unroll: bool):
+def direction(groups, v, S, Z, mu, a_index: int, unroll: bool, rel: float = 0.0):
     """``(Δv, ok)``: the HKM Newton direction towards ``S Z = μ I`` at ``(v, S, Z)`` on
     the data ``groups`` (``_jax_track._newton``'s ``dv``), and whether ``S`` and the
-    Schur complement factored."""
+    Schur complement factored.
+
+    ``rel > 0``: the target moves with the point, μ = rel·ã/ν (the tracking step's
+    relative gap target, ã = v_a): then dZ gains (rel/ν)·Δv_a·S⁻¹ and the Schur system
+    becomes (M − (rel/ν)·u e_aᵀ) Δv = rhs with u = 𝒜*(S⁻¹), solved by Sherman-Morrison
+    from two solves with M."""
     c = ipm._e(v.shape[0], a_index, v.dtype)
     Rp = tuple(Fi - Si for Fi, Si in zip(ipm._ev(groups, v), S))
     fac, okS = ipm._inv_factors(S, unroll)
     LiS = [f[0] for f in fac]
     Sinv = [f[1] for f in fac]
     solve, okM = ipm._chol_solver(ipm._schur(groups, LiS, Z), unroll)
-    rhs = (mu * ipm._adj(groups, Sinv) - c
-           - ipm._adj(groups, tuple(Si @ R @ Zi for Si, R, Zi in zip(Sinv, Rp, Z))))
-    return solve(rhs), okS & okM
+    u = ipm._adj(groups, Sinv)
+    rhs = mu * u - c - ipm._adj(groups, tuple(Si @ R @ Zi for Si, R, Zi in zip(Sinv, Rp, Z)))
+    y = solve(rhs)
+    if rel > 0.0:
+        k = rel / sum(Si.shape[0] * Si.shape[1] for Si in S)
+        z = solve(u)
+        den = 1.0 - k * z[a_index]
+        okM = okM & (jnp.abs(den) > 1e-12)
+        y = y + z * (k * y[a_index] / jnp.where(okM, den, 1.0))
+    return y, okS & okM
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
-def implicit_point(st, margin: float, a_index: int, unroll: bool, data, v, S, Z):
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4))
+def implicit_point(st, margin: float, a_index: int, unroll: bool, rel: float, data, v, S, Z):
     """``v`` (module docstring: its tangent is the central point's, by the implicit
     function theorem). ``data``: this step's normalised ``LMIData``; ``S``, ``Z``: the
-    point's slack and dual blocks, per group of ``affine_blocks``."""
+    point's slack and dual blocks, per group of ``affine_blocks``. ``rel``: 0 for a
+    converged solve (the point's own μ = tr(SZ)/ν held), the relative gap target for a
+    tracking step (μ = rel·ã/ν, moving with the point: :func:`direction`)."""
     return v
 
 
 @implicit_point.defjvp
-def _implicit_point_jvp(st, margin, a_index, unroll, primals, tangents):
+def _implicit_point_jvp(st, margin, a_index, unroll, rel, primals, tangents):
     data, v, S, Z = primals
     v, S, Z = jax.lax.stop_gradient((v, S, Z))
-    mu = ipm._tr(S, Z) / sum(Si.shape[0] * Si.shape[1] for Si in S)
+    nu = sum(Si.shape[0] * Si.shape[1] for Si in S)
+    mu = rel * jnp.abs(v[a_index]) / nu if rel > 0.0 else ipm._tr(S, Z) / nu
 
     def dv_of(d):
         groups, _ = affine_blocks(st, d, margin)
-        return direction(groups, v, S, Z, mu, a_index, unroll)
+        return direction(groups, v, S, Z, mu, a_index, unroll, rel)
 
     (_, ok), (t, _) = jax.jvp(dv_of, (data,), (tangents[0],))
     ok = ok & jnp.all(jnp.isfinite(t))

@@ -384,7 +384,8 @@ def step(problem: JaxProblem, state: TrackState, config: TrackConfig = TrackConf
         f0 = jnp.sqrt(sum(jnp.sum(g.F0 ** 2) for g in g_run))
         blocks = S, Z
     if implicit:
-        v = implicit_point(st, config.margin, st.a_index, config.unroll, data, v, *blocks)
+        v = implicit_point(st, config.margin, st.a_index, config.unroll, config.gap_target,
+                           data, v, *blocks)
     Qn, Yn, an, Xn = unpack(st, v)
     K, okK = spd_solve(Qn, Yn, config.unroll)
     certified = healthy & pivots & okK & jnp.all(jnp.isfinite(K))

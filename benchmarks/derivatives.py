@@ -1,0 +1,87 @@
+"""Cost of forward-mode derivatives of every margin against the primal run, same draws,
+same process (issue 21's targets: a tangent batch of all dispersed coefficients ≤ 3× a
+primal run, its compile ≤ 2× the primal compile), and their NaN count.
+
+    python benchmarks/derivatives.py --json OUT.json [--study studies/mc/aero_uniform.toml]
+        [--draws 64] [--duration S] [--repeat 2]
+
+For the study's first ``--draws`` draws (one batch): the primal program
+(``engine.run_jit``, what a campaign runs) and the derivative program
+(:func:`hmc_jax.campaign.gradients.jacobian`: ``vmap`` of ``jvp`` over the d unit
+tangents, the primal inside it computed once), each compiled (first call: compile +
+run) and run again ``--repeat`` times (the best run kept). ``--duration`` shortens the
+flights (the study's ``sim.duration_s``), for a quick look. Reported: seconds of each,
+the ratios, NaN entries of the (draws, requirements, coefficients) array and how many
+draws are ok.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", required=True)
+    ap.add_argument("--study", default=str(ROOT / "studies/mc/aero_uniform.toml"))
+    ap.add_argument("--draws", type=int, default=64)
+    ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--repeat", type=int, default=2)
+    a = ap.parse_args(argv)
+
+    import jax
+    import numpy as np
+    jax.config.update("jax_enable_x64", True)
+    from hmc_jax import study as S
+    from hmc_jax.campaign import draws as D, gradients as G
+    from hmc_jax.loops import engine, settings
+
+    st = S.load(a.study)
+    if a.duration is not None:
+        st = dataclasses.replace(st, sim=dataclasses.replace(st.sim, duration_s=a.duration))
+    setup = settings.engine_setup(st)
+    names = G.check_differentiable(st)
+    table = D.sample(st, range(a.draws))
+    batch = D.engine_draws(st, table, seed=st.campaign.seed)
+    vals = table[list(names)].to_numpy(float)
+
+    def timed(f):
+        t0 = time.perf_counter()
+        r = f()
+        jax.block_until_ready(jax.tree_util.tree_leaves(r))
+        return time.perf_counter() - t0, r
+
+    primal = lambda: engine.run_jit(setup.config, setup.controls, batch)  # noqa: E731
+    deriv = lambda: G.jacobian(st, setup, batch, vals, names)  # noqa: E731
+    p_first, _ = timed(primal)
+    p_run = min(timed(primal)[0] for _ in range(a.repeat))
+    d_first, (out, J) = timed(deriv)
+    d_run = min(timed(deriv)[0] for _ in range(a.repeat))
+    ok = int(np.sum(np.asarray(out.status) == engine.DRAW_OK))
+    res = {"study": a.study, "draws": a.draws, "duration_s": st.sim.duration_s,
+           "resolve": st.lmi.resolve, "coefficients": list(names),
+           "requirements": int(J.shape[1]),
+           "primal": {"first_call_s": p_first, "run_s": p_run,
+                      "compile_s": p_first - p_run},
+           "derivatives": {"first_call_s": d_first, "run_s": d_run,
+                           "compile_s": d_first - d_run},
+           "run_ratio": d_run / p_run, "compile_ratio": (d_first - d_run) / (p_first - p_run),
+           "nan_entries": int(np.isnan(J[np.asarray(out.status) == engine.DRAW_OK]).sum()),
+           "entries": int(J[np.asarray(out.status) == engine.DRAW_OK].size), "ok_draws": ok,
+           "machine": {"cpu": platform.processor() or platform.machine(),
+                       "devices": [str(d) for d in jax.devices()]}}
+    Path(a.json).write_text(json.dumps(res, indent=1))
+    print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,171 @@
+"""Forward-mode derivatives through the closed loop (issue 21, docs/derivatives.md).
+
+References: analytic derivatives for the NaN-safe functions; central differences of the
+same function for the LMI step's implicit tangent (the central point of the tracking
+target, a smooth function of the data); central differences of the engine itself for
+the closed loop, with the tolerance its roughness allows (measured, stated below).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hmc_jax import safe, lmi, study as S
+from hmc_jax.campaign import draws as D, gradients as G
+from hmc_jax.errors import StudyError
+from hmc_jax.loops import engine, settings
+from hmc_jax.study.requirements import requirements
+
+TINY = "tests/data/mc_tiny.toml"
+
+
+def test_safe_functions_have_finite_derivatives_at_zero_and_true_ones_elsewhere():
+    """√, ‖·‖, division and 1/√ at the point where the plain function's derivative is
+    infinite or NaN: value as the plain one, derivative 0 there; elsewhere the analytic
+    derivative."""
+    for f, x, dfx in ((safe.sqrt, 4.0, 0.25), (safe.rsqrt, 4.0, -1 / 16),
+                      (lambda v: safe.div(1.0, v), 2.0, -0.25)):
+        v, t = jax.jvp(f, (jnp.asarray(x),), (jnp.asarray(1.0),))
+        assert np.isclose(float(t), dfx)
+        v0, t0 = jax.jvp(f, (jnp.asarray(0.0),), (jnp.asarray(1.0),))
+        assert np.isfinite(float(t0)) and float(t0) == 0.0
+    z = jnp.zeros(3)
+    n, t = jax.jvp(safe.norm, (z,), (jnp.ones(3),))
+    assert float(n) == 0.0 and float(t) == 0.0
+    x = jnp.array([3.0, 4.0, 0.0])
+    n, t = jax.jvp(safe.norm, (x,), (jnp.array([1.0, 0.0, 0.0]),))
+    assert float(n) == 5.0 and np.isclose(float(t), 0.6)
+    # the plain √ at 0 gives the NaN this module exists for
+    _, bad = jax.jvp(lambda v: jnp.maximum(jnp.sqrt(v), 1e-12), (jnp.asarray(0.0),),
+                     (jnp.asarray(0.0),))
+    assert np.isnan(float(bad))
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    st = S.load(TINY)
+    setup = settings.engine_setup(st, resolve="tracking")
+    table = D.sample(st, range(4))
+    batch = D.engine_draws(st, table, seed=st.campaign.seed)
+    return st, setup, table, batch
+
+
+@pytest.mark.timeout(900)
+def test_lmi_step_implicit_tangent_equals_the_central_points_derivative(tiny):
+    """One tracking step's implicit tangent (``tangent="implicit"``: the implicit function
+    theorem at the iterate, with the relative gap target μ = 10⁻³·ã/ν moving with it),
+    taken at the central point of the tracking target, against two references: (1) the
+    derivative through the iterations (``tangent="iterations"``) of that central point
+    computed as 40 Newton steps from a converged solve, a different computation of the
+    same derivative: equal to 1e-5 relative (measured 1e-7); (2) central differences of
+    that central point's gain at h = 1e-3 of |x|: 1e-2 (measured 3e-3 on α; below
+    h = 1e-4 the converged solve the 40 steps start from jitters, measured)."""
+    st, setup, _, batch = tiny
+    cfg, ctl = setup.config, setup.controls
+    carry = jax.vmap(lambda d: engine.init(cfg, ctl, d))(batch)
+    pre = jax.jit(lambda d, c: jax.vmap(
+        lambda d_, c_: engine._identify_and_compensate(cfg, ctl, d_, c_, 0))(d, c))(batch, carry)
+    big = lmi.JaxConfig(ipm=cfg.solver.ipm._replace(max_iter=60, cold_iter=60),
+                        tangent="iterations")
+    central = lmi.TrackConfig(iterations=40, gap_target=1e-3, margin=cfg.track.margin,
+                              x_floor=cfg.track.x_floor, tangent="iterations")
+    one = central._replace(iterations=1, tangent="implicit")
+    for c in (0, 2):  # α and φ: their initial states are away from 0 (β starts at 0)
+        A, B, umax, ymax = pre.A[0, c], pre.B[0, c], pre.umax[0, c], pre.ymax[0, c]
+        x0 = pre.x[0, c]
+
+        def prob(x):
+            return engine._problem(cfg, ctl, A, B, x, umax, ymax)
+
+        w0 = lmi.jax_warm_init(prob(x0))
+
+        def centre(x):
+            p = prob(x)
+            _, w = lmi.jax_solve(p, w0, big)
+            r, nxt = lmi.track_step(p, lmi.track_from_warm(p, w, central), central)
+            return r.K[0], nxt
+
+        centre = jax.jit(centre)
+        (K0, T0) = centre(x0)
+        implicit = jax.jit(lambda x: lmi.track_step(prob(x), T0, one)[0].K[0])
+        dx = jnp.array([0.3, -1.0, 0.7]) * jnp.max(jnp.abs(x0))
+        K1, dK = jax.jvp(implicit, (x0,), (dx,))
+        _, (dK_iter, _) = jax.jvp(centre, (x0,), (dx,))
+        h = 1e-3
+        fd = (centre(x0 + h * dx)[0] - centre(x0 - h * dx)[0]) / (2 * h)
+        scale = float(jnp.max(jnp.abs(dK_iter)))
+        assert np.all(np.isfinite(np.asarray(dK))) and scale > 0
+        assert float(jnp.max(jnp.abs(dK - dK_iter))) <= 1e-5 * scale
+        assert float(jnp.max(jnp.abs(dK - fd))) <= 1e-2 * scale
+
+
+@pytest.fixture(scope="module")
+def jac(tiny):
+    st, setup, table, batch = tiny
+    names = G.check_differentiable(st)
+    vals = table[list(names)].to_numpy(float)
+    out, J = G.jacobian(st, setup, batch, vals, names)
+    return names, vals, out, J
+
+
+@pytest.mark.timeout(1200)
+def test_closed_loop_margin_derivatives_are_finite_and_match_central_differences(tiny, jac):
+    """Every margin's derivative in every dispersed coefficient of mc_tiny under
+    ``tracking`` (4 draws × 3 coefficients × 10 requirements): no NaN; against central
+    differences of the engine at h = 1 % of each coefficient's range, on the entries
+    large enough to measure (|∂m/∂p|·width ≥ 1e-3): the signs agree on ≥ 90 % and the
+    median relative difference is ≤ 0.3. The engine's map is piecewise smooth with
+    small jumps (re-solve decisions, step lengths, iteration counts; docs/derivatives.md):
+    its differences do not converge as h → 0 (measured: median relative difference 15 %
+    at h = 1 % of the range, 200 % at 0.1 %), so a tighter test would measure the jumps."""
+    st, setup, table, batch = tiny
+    names, vals, out, J = jac
+    assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 4
+    assert not np.isnan(J).any()
+    reqs = requirements(st)
+    src = tuple(G._metric_source(r.column) for r in reqs)
+    bounds = np.array([r.bound for r in reqs])
+    run = jax.jit(lambda b, v: G._select(
+        engine.run(setup.config, setup.controls, G.with_values(b, names, v)).metrics, src))
+    rel, same = [], []
+    for j, n in enumerate(names):
+        d = getattr(st.dispersions, n)
+        w = d.hi - d.lo
+        h = 1e-2 * w
+        vp, vm = vals.copy(), vals.copy()
+        vp[:, j] += h
+        vm[:, j] -= h
+        fd = -(np.asarray(run(batch, vp)) - np.asarray(run(batch, vm))) / (2 * h) / bounds
+        big = np.abs(J[:, :, j]) * w >= 1e-3
+        rel += (np.abs(fd - J[:, :, j])[big] / np.abs(J[:, :, j])[big]).tolist()
+        same += (np.sign(fd) == np.sign(J[:, :, j]))[big].tolist()
+    assert len(rel) >= 10
+    assert np.mean(same) >= 0.9, np.mean(same)
+    assert np.median(rel) <= 0.3, np.median(rel)
+
+
+def _noisy_tiny(tmp_path):
+    text = open(TINY).read().replace(
+        'kxx = { dist = "uniform" }',
+        'kxx = { dist = "uniform" }\nnoise_variance_deg2 = { dist = "uniform", lo = 0.0, hi = 1e-4 }')
+    path = tmp_path / "noisy.toml"
+    path.write_text(text)
+    return path
+
+
+def test_gradients_refuse_a_noise_level_dispersion(tmp_path):
+    """--gradients on a study dispersing the noise variance: StudyError naming it; the
+    command exits 2 with one line and writes nothing."""
+    import subprocess
+    import sys
+    path = _noisy_tiny(tmp_path)
+    with pytest.raises(StudyError, match="noise_variance_deg2"):
+        G.check_differentiable(S.load(path))
+    out = tmp_path / "camp"
+    r = subprocess.run([sys.executable, "-m", "hmc_jax.cli", "campaign", str(path), "--out",
+                        str(out), "--gradients", "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr
+    assert "noise_variance_deg2" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not out.exists()
