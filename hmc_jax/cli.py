@@ -86,7 +86,7 @@ def _cmd_campaign(args) -> int:
     path = run_campaign(args.study, out, draws=args.draws, chunk=args.chunk,
                         seed=args.seed, trajectories=traj, progress=not args.quiet,
                         workers=args.workers, scheduler=args.scheduler,
-                        compile_cache=args.compile_cache)
+                        compile_cache=args.compile_cache, gradients=args.gradients)
     import pandas as pd
     df = pd.read_parquet(path)
     print(f"{path}: {len(df)} draws, {int(df['passed'].sum())} passed every requirement, "
@@ -179,7 +179,8 @@ def _cmd_search(args) -> int:
                      seed=args.seed, stop_at_failure=args.stop_at_failure,
                      baseline=not args.no_baseline, progress=not args.quiet,
                      objective=args.objective, requirement=args.requirement,
-                     study=study, text=text)
+                     study=study, text=text, refine=args.refine,
+                     refine_budget=args.refine_budget)
     m = _json.loads((out / "manifest.json").read_text())
     s, b = m["search"], m["baseline"]
     obj = s.get("objective", "margin")
@@ -192,6 +193,15 @@ def _cmd_search(args) -> int:
              "failing" if b else "")
           + f"; replay the worst: hmc-jax replay {out} --draw {s['best']['draw']}",
           file=sys.stderr)
+    if args.refine:
+        from .robust.refine import REFINE_FILE
+        r = _json.loads((out / REFINE_FILE).read_text())
+        a, b = r["start"], r["refined"]
+        print(f"{out}: refinement (L-BFGS-B on the gradient): worst {r['objective']} "
+              f"{_margin(a['objective'])} -> {_margin(b['objective'])} in {r['flights']} "
+              f"flights with derivatives ({r['message']}); there: "
+              + ", ".join(f"{k} = {v:.5g}" for k, v in b["values"].items()),
+              file=sys.stderr)
     return 0
 
 
@@ -203,6 +213,10 @@ def _cmd_search_each(args) -> int:
         if v is not None:
             raise CampaignError(f"--each-requirement and {flag} {v!r}: give one of them "
                                 "(--each-requirement searches every requirement's own margin)")
+    if args.refine or args.refine_budget is not None:
+        raise CampaignError("--each-requirement and --refine: not offered together (refine "
+                            "one requirement's worst case: hmc-jax search STUDY --requirement "
+                            "NAME --refine)")
     for flag, v in (("--stop-at-failure", args.stop_at_failure),
                     ("--no-baseline", args.no_baseline)):
         if v:
@@ -231,19 +245,31 @@ def _cmd_search_each(args) -> int:
 def _cmd_rare(args) -> int:
     import json as _json
 
-    from .robust.rare import run_rare
+    from .robust.rare import default_out, run_rare
     text, study = _read_study(args.study)
-    out = Path(args.out) if args.out is not None else Path("runs") / f"{study.study.name}-rare"
-    _resumable("subset simulation", out, args.quiet)
+    out = Path(args.out) if args.out is not None else default_out(study, args.method,
+                                                                   args.requirement)
+    _resumable("subset simulation" if args.method == "subset" else "FORM importance sampling",
+               out, args.quiet)
     out = run_rare(args.study, out, target_cov=args.target_cov, per_level=args.per_level,
                    p0=args.p0, budget=args.budget, seed=args.seed, progress=not args.quiet,
-                   study=study, text=text)
+                   study=study, text=text, method=args.method, requirement=args.requirement)
     r = _json.loads((out / "manifest.json").read_text())["rare"]
     p, ci = r["probability"], r["interval"]
     fmt = lambda v: "n/a" if v is None else f"{v:.3g}"  # noqa: E731
-    print(f"{out}: failure probability {fmt(p)} (CoV {fmt(r['cov'])}, 95 % interval "
-          f"[{fmt(ci[0])}, {fmt(ci[1])}]) from {len(r['runs'])} subset simulation run(s), "
-          f"{r['evaluations']} simulations, {r['failing']} failing samples"
+    if args.method == "form":
+        how = (f"FORM β = {fmt(r['beta'])}, p_f(FORM) = Φ(−β) = {fmt(r['pf_form'])} "
+               "(HL-RF " + ("converged in" if r["hlrf_stopped"] == "converged" else
+                            f"stopped ({r['hlrf_stopped']}) after")
+               + f" {r['iterations']} iterations, "
+               f"{r['derivative_evaluations']} flights with derivatives); importance "
+               f"sampling at the design point: ")
+        src = f"from {r['evaluations']} simulations, {r['failing']} failing"
+    else:
+        how, src = "", (f"from {len(r['runs'])} subset simulation run(s), "
+                        f"{r['evaluations']} simulations, {r['failing']} failing samples")
+    print(f"{out}: {how}failure probability {fmt(p)} (CoV {fmt(r['cov'])}, 95 % interval "
+          f"[{fmt(ci[0])}, {fmt(ci[1])}]) {src}"
           + ("" if r["reached_target"] else
              f"; the target CoV {r['target_cov']:g} was NOT reached within the budget"),
           file=sys.stderr)
@@ -315,6 +341,10 @@ def main(argv=None) -> int:
                    "cluster: tcp://HOST:PORT or a scheduler file")
     c.add_argument("--compile-cache", default=None, metavar="DIR", help="JAX persistent "
                    "compilation cache folder (new workers and reruns load instead of compiling)")
+    c.add_argument("--gradients", action="store_true", help="also the derivative of every "
+                   "requirement's margin with respect to every dispersed value, per draw, by "
+                   "forward mode through the closed loop (gradients.parquet; "
+                   "docs/derivatives.md)")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(fn=_cmd_campaign)
     se = sub.add_parser("search", help="worst case of a study's dispersions (CMA-ES on the "
@@ -339,21 +369,36 @@ def main(argv=None) -> int:
                     "generation holding a failure")
     se.add_argument("--no-baseline", action="store_true", help="skip the plain Monte Carlo "
                     "baseline (as many simulations as the search used)")
+    se.add_argument("--refine", action="store_true", help="then refine the best point by "
+                    "L-BFGS-B on the objective's gradient (flights with derivatives, forward "
+                    "mode): refine.parquet, refine.json")
+    se.add_argument("--refine-budget", type=int, default=None, help="most flights of the "
+                    "refinement (default 20)")
     se.add_argument("--out", default=None, help="folder (default runs/<study name>-search)")
     se.add_argument("--quiet", action="store_true", help="no progress bar")
     se.set_defaults(fn=_cmd_search)
-    ra = sub.add_parser("rare", help="failure probability by subset simulation")
+    ra = sub.add_parser("rare", help="failure probability by subset simulation, or by FORM "
+                        "and importance sampling")
     ra.add_argument("study", help="study TOML file with random [dispersions]")
+    ra.add_argument("--method", choices=("subset", "form"), default="subset",
+                    help="subset: subset simulation (default); form: the design point by "
+                    "improved HL-RF on the margin's derivatives, then importance sampling "
+                    "there")
+    ra.add_argument("--requirement", default=None, help="the limit state is this "
+                    "requirement's own margin (margin_NAME) instead of the draw margin")
     ra.add_argument("--target-cov", type=float, default=0.2, help="independent runs are "
                     "pooled until the estimate's coefficient of variation is at most this "
                     "(default 0.2)")
     ra.add_argument("--per-level", type=int, default=None, help="samples per level N "
-                    "(default 500)")
+                    "(default 500); with --method form, the importance sampling batch "
+                    "(flights per engine batch, default 100)")
     ra.add_argument("--p0", type=float, default=None, help="conditional probability of a "
-                    "level (default 0.1)")
-    ra.add_argument("--budget", type=int, default=None, help="most simulations (default 100000)")
+                    "level (default 0.1; not with --method form)")
+    ra.add_argument("--budget", type=int, default=None, help="most simulations (default "
+                    "100000; with --method form, of importance sampling)")
     ra.add_argument("--seed", type=int, default=None, help="default: the study's campaign seed")
-    ra.add_argument("--out", default=None, help="folder (default runs/<study name>-rare)")
+    ra.add_argument("--out", default=None, help="folder (default runs/<study name>-rare, "
+                    "-rare-form with --method form, then -<requirement> with --requirement)")
     ra.add_argument("--quiet", action="store_true", help="no progress bar")
     ra.set_defaults(fn=_cmd_rare)
     mg = sub.add_parser("margin", help="pass rate and worst margin against a scale of the "

@@ -30,7 +30,7 @@ import pandas as pd  # noqa: E402
 
 from . import statistics as analysis  # noqa: E402
 from .plots import axis_limits, off_scale_note  # noqa: E402
-from . import regions, robust_report  # noqa: E402
+from . import local_sensitivity, regions, robust_report  # noqa: E402
 from .robust_report import WORST_FILE, worst_table  # noqa: E402
 from .robust_report import png_base64 as _png  # noqa: E402
 from .tables import html_table, markdown_table  # noqa: E402
@@ -54,7 +54,7 @@ CSS = ("body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-co
        "figcaption{font-size:13px;color:#333;max-width:900px}"
        ".wide{overflow-x:auto}")
 #: figures placed right after the verdict, before the tables
-LEAD_FIGURES = ("requirement_shares", "search", "levels")
+LEAD_FIGURES = ("requirement_shares", "search", "levels", "form")
 
 
 class Figure(NamedTuple):
@@ -377,6 +377,18 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
             f"{w.column} of every draw against the parameters it is most sensitive to "
             f"({', '.join(strongest)}); red crosses: draws that failed a requirement; the "
             f"bound of {w.name} ({w.text}) dashed where on scale.")
+    grads = local_sensitivity.read(folder)
+    local_rows = []
+    if grads is not None:
+        ltab = local_sensitivity.table(grads, df, study)
+        summ["local_sensitivity"] = ltab.to_dict(orient="records")
+        lfig = local_sensitivity.figure(ltab)
+        if lfig is not None:
+            figs["local_sensitivity"] = Figure(_png(lfig), local_sensitivity.CAPTION)
+        moving = local_sensitivity.moving(ltab)
+        local_rows = [("Local sensitivities (∂margin/∂parameter × range width) beside PRCC",
+                       ltab[ltab["requirement"].isin(moving)].round(5))]
+        disagree = ltab[ltab["agree"] == "NO"]
     trajs, stray = load_trajectories(folder, study, df["draw"])
     figs["envelopes"] = _figure(fig_envelopes(trajs, study), envelope_caption(trajs))
     figs = {k: v for k, v in figs.items() if v is not None}
@@ -443,6 +455,12 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
                      "mismatch with the true model, not an identification error.")
     if not sampled:
         notes.append(SENSITIVITY_LEFT_OUT)
+    if grads is not None:
+        notes.append(local_sensitivity.NOTE + (
+            " They disagree on " + "; ".join(f"{r.requirement}/{r.parameter} (median "
+                                              f"{r.median:+.3g}, PRCC {r.prcc_margin:+.2f})"
+                                              for r in disagree.itertuples()) + "."
+            if len(disagree) else " No clear disagreement of sign."))
     if stray:
         notes.append(f"Left out of the envelopes: {', '.join(stray)} in trajectories/, of draws "
                      "the draws table does not hold.")
@@ -461,6 +479,7 @@ def write_report(folder: str | Path, out: str | Path | None = None) -> dict[str,
         region_rows = []
     sections = extra_sections + [
         ("Status of the draws", status), ("Requirements", req_show), *region_rows,
+        *local_rows,
         ("Percentiles and 95 % upper tolerance bounds", pct),
         ("LMI health (shares of channel-steps)", health),
         (ident_title, ident),
@@ -533,7 +552,12 @@ def _method_part(kind, folder, df, manifest, figs):
             lead += (f" Plain Monte Carlo with the same {b['draws']} simulations: worst margin "
                      f"{fmt(b['best']['margin'])}, "
                      + (f"first failure after {bf}." if bf else "no failure."))
-        return lead, []
+        refined = _refinement(folder)
+        if refined is None:
+            return lead, []
+        return lead + " " + refined[0], [refined[1]]
+    if kind == "rare" and manifest["identity"].get("method") == "form":
+        return _form_part(folder, df, manifest, figs)
     if kind == "rare":
         r = manifest["rare"]
         ci = r["interval"]
@@ -555,6 +579,75 @@ def _method_part(kind, folder, df, manifest, figs):
         return lead, [("Subset simulation runs", runs), ("Levels", levels),
                       ("Failing samples (lowest margin first, at most 20)", fails[show])]
     return "", []
+
+
+def _refinement(folder):
+    """``(sentence, (title, table))`` of a search's ``refine.json`` (``hmc-jax search
+    --refine``), None without one."""
+    import json
+    path = folder / "refine.json"
+    if not path.is_file():
+        return None
+    try:
+        r = json.loads(path.read_text(encoding="utf-8"))
+        a, b = r["start"], r["refined"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise AnalysisError(f"{str(path)!r}: not a refinement result ({type(exc).__name__}: "
+                            f"{exc}); it was damaged after hmc-jax wrote it") from None
+    fmt = lambda v: "−inf" if v is None else f"{v:.4g}"  # noqa: E731  (JSON null = −inf)
+    what = "worst margin" if r["objective"] == "margin" else f"worst {r['objective']}"
+    text = (f"Refinement (L-BFGS-B on the gradient, flights with derivatives, from draw "
+            f"{a['draw']}): " + (f"lowered the {what} from {fmt(a['objective'])} to "
+                                 f"{fmt(b['objective'])}" if b["improved"] else
+                                 f"did not lower the {what} ({fmt(a['objective'])})")
+            + f" in {r['flights']} flights ({r['message']}); "
+            + (f"held there by {b['requirement']}." if r["objective"] == "margin" else
+               f"the draw margin there {fmt(b['margin'])} ({b['requirement']})."))
+    tab = pd.DataFrame([{"coefficient": n, "search's best value": a["values"][n],
+                         "refined value": b["values"][n], "search's best y": a["y"][n],
+                         "refined y": b["y"][n]} for n in a["values"]])
+    return text, ("Refinement of the worst point (refine.json)", tab)
+
+
+def _form_part(folder, df, manifest, figs):
+    """The lead, figure and tables of an ``hmc-jax rare --method form`` folder."""
+    import json
+    path = folder / manifest["rare"].get("form_file", "form.json")
+    try:
+        res = json.loads(path.read_text(encoding="utf-8"))
+        s = res["importance_sampling"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise AnalysisError(f"{str(path)!r}: not a FORM result ({type(exc).__name__}: "
+                            f"{exc}); it was damaged after hmc-jax wrote it") from None
+    fmt = lambda v: "n/a" if v is None else f"{v:.4g}"  # noqa: E731  (JSON null)
+    ci = s["interval"]
+    dp = res["design_point"]["values"]
+    lead = (f"FORM (improved HL-RF from the nominal point, limit state "
+            f"{res['limit_state']}): β = {fmt(res['beta'])}, p_f(FORM) = Φ(−β) = "
+            f"{fmt(res['pf_form'])} (HL-RF "
+            + ("converged in" if res["converged"] else f"stopped ({res['stopped']}) after")
+            + f" {res['iterations']} iterations"
+            + ("" if res["converged"] else
+               "; not converged: β and p_f(FORM) are those of its last iterate, which the "
+               "importance sampling estimate does not depend on")
+            + f"). Importance sampling at the design point: failure probability "
+            f"{fmt(s['probability'])}, coefficient of variation {fmt(s['cov'])}, 95 % "
+            f"interval [{fmt(ci[0])}, {fmt(ci[1])}], from {s['samples']} simulations, "
+            f"{s['failures']} failing"
+            + ("" if s["converged"] else
+               f" (the target CoV {s['target_cov']:g} was NOT reached)")
+            + f". Flights used: {res['derivative_evaluations']} with derivatives (HL-RF, "
+            f"{res['derivative_calls']} batches of {res['derivative_batch']}) and "
+            f"{s['samples']} of importance sampling. Design point: "
+            + ", ".join(f"{n} = {v:.4g}" for n, v in dp.items()) + ".")
+    figs["form"] = Figure(*robust_report.fig_form(df, res))
+    col = res["limit_state"]
+    fails = df.loc[~(df[col].to_numpy(float) >= 0)].sort_values(col).head(20)
+    show = [c for c in dict.fromkeys(["draw", "batch", col, "margin", "margin_requirement",
+                                      "status", "weight"] + list(manifest["rare"]["space"]))
+            if c in fails.columns]
+    return lead, robust_report.form_tables(res) + [
+        ("Failing importance samples (lowest first, at most 20)", fails[show])]
 
 
 def write_margin_report(folder: Path, out=None) -> dict[str, Path]:

@@ -1,6 +1,6 @@
 """Report pieces of the robustness questions: every draw against every requirement, a
-search's margin against simulations, a subset simulation's levels, and the margin
-against scale of ``hmc-jax margin``.
+search's margin against simulations, a subset simulation's levels, a FORM run's design
+point and importance samples, and the margin against scale of ``hmc-jax margin``.
 
 Figures return base64 PNG (:func:`png_base64`, also the campaign report's); a margin of −inf
 (a draw that is not ``ok``) is drawn at the bottom of its axis, marked and counted in
@@ -135,6 +135,70 @@ def fig_levels(rows: pd.DataFrame, levels: list[dict]) -> tuple[str, str]:
            "of its samples); the last threshold is 0, the failure boundary. Samples that "
            "are not ok are drawn at the bottom.")
     return png_base64(fig), cap
+
+
+def fig_form(rows: pd.DataFrame, result: dict) -> tuple[str, str]:
+    """A FORM run (``hmc-jax rare --method form``): its importance samples in standard
+    normal space, in the plane of the two coordinates of largest importance |α_j| (one
+    coordinate: z against the limit state), failures red, with the HL-RF path from the
+    origin to the design point z*."""
+    names = list(result["alpha"])
+    alpha = np.array([np.nan if result["alpha"][n] is None else result["alpha"][n]
+                      for n in names], float)
+    order = np.argsort(-np.nan_to_num(np.abs(alpha), nan=-1.0), kind="stable")
+    g = rows[result["limit_state"]].to_numpy(float)
+    bad = ~(g >= 0)
+    path = np.array([[h["z"][n] for n in names] for h in result["history"]])
+    fig, ax = plt.subplots(figsize=(6.5, 5))
+    if len(names) >= 2:
+        i, j = order[:2]
+        zi, zj = rows[f"z_{names[i]}"].to_numpy(float), rows[f"z_{names[j]}"].to_numpy(float)
+        ax.scatter(zi[~bad], zj[~bad], s=8, color="C0", lw=0, alpha=0.7, label="passed")
+        ax.scatter(zi[bad], zj[bad], s=14, color="red", marker="x", lw=0.8, label="failed")
+        ax.plot(path[:, i], path[:, j], "k.-", lw=1, label="HL-RF iterates")
+        ax.plot(path[-1, i], path[-1, j], "k*", ms=12, label="design point z*")
+        ax.plot(0, 0, "ko", mfc="none", ms=8, label="nominal (z = 0)")
+        ax.set_xlabel(f"z of {names[i]}")
+        ax.set_ylabel(f"z of {names[j]}")
+        ax.set_aspect("equal", adjustable="datalim")
+        where = f"the plane of {names[i]} and {names[j]}, the two largest |α|"
+    else:
+        z = rows[f"z_{names[0]}"].to_numpy(float)
+        floor = _floor(g)
+        gs = np.where(np.isfinite(g), g, floor)
+        ax.scatter(z[~bad], gs[~bad], s=8, color="C0", lw=0, label="passed")
+        ax.scatter(z[bad], gs[bad], s=14, color="red", marker="x", lw=0.8, label="failed")
+        ax.axvline(path[-1, 0], color="k", lw=1, label="design point z*")
+        ax.axhline(0.0, color="r", ls="--", lw=1)
+        ax.set_xlabel(f"z of {names[0]}")
+        ax.set_ylabel(result["limit_state"])
+        where = f"z of {names[0]} against the limit state"
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    cap = (f"FORM: the {len(rows)} importance samples (z ~ N(z*, I), standard normal "
+           f"coordinates, u = Φ(z)) in {where}; red crosses fail ({int(bad.sum())}); the "
+           "HL-RF iterates from the nominal point to the design point z*, the nearest "
+           f"point of the limit state surface found (β = {result['beta']:.3g}).")
+    return png_base64(fig), cap
+
+
+def form_tables(result: dict) -> list[tuple[str, pd.DataFrame]]:
+    """The report's tables of ``form.json``: the design point per coefficient, and the
+    HL-RF iterates."""
+    dp = result["design_point"]
+    point = pd.DataFrame([{"coefficient": n, "nominal value": dp["nominal"][n],
+                           "design point value": dp["values"][n], "z*": dp["z"][n],
+                           "alpha": result["alpha"][n],
+                           "alpha²": (None if result["alpha"][n] is None
+                                      else result["alpha"][n] ** 2)}
+                          for n in dp["z"]])
+    its = pd.DataFrame([{"iteration": h["iteration"], "g": h["g"],
+                         "|grad g|": h["gradient_norm"],
+                         "|z|": float(np.linalg.norm(list(h["z"].values()))),
+                         "step": h["step"], **{f"z_{n}": v for n, v in h["z"].items()}}
+                        for h in result["history"]])
+    return [("FORM design point (importance factors α = −∇g/|∇g| at z*)", point),
+            ("HL-RF iterates", its)]
 
 
 def fig_margin_scale(rows: list[dict]) -> tuple[str, str]:

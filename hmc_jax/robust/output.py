@@ -48,16 +48,34 @@ def identity(kind: str, study, seed: int, chunk: int, **arguments) -> dict:
     return {**ident, "kind": kind, **arguments}
 
 
+def found_manifest(out: Path, ident: dict, flags: dict, what: str) -> dict | None:
+    """The manifest already in ``out`` if it is the run ``ident``'s (None: there is
+    none), read without the lock: the refusals of :func:`open_folder` (another kind,
+    another run) before costly work that precedes opening it (which checks again,
+    under the lock)."""
+    out = Path(out)
+    if not (out / folder.MANIFEST).is_file():
+        return None
+    found = folder.read_manifest(out) or {}
+    kind = found.get("identity", {}).get("kind", "campaign")
+    if kind != ident["kind"]:
+        raise HmcError(f"--out {str(out)!r}: holds a {kind} folder, not a {ident['kind']} "
+                       "one; give a new folder")
+    folder.check_identity(out, found["identity"], ident, flags, what)
+    return found
+
+
 def stored_count(out: Path) -> int:
     """Simulations stored in the folder's batch files (names only, cheap)."""
     return folder.done_count(out) + folder.done_count(out, BASELINE_CHUNKS)
 
 
 @contextlib.contextmanager
-def open_folder(out: Path, ident: dict, study_text: str, flags: dict):
+def open_folder(out: Path, ident: dict, study_text: str, flags: dict, what: str | None = None):
     """Open ``out`` for the search or subset simulation ``ident`` (the campaign folder
     protocol, :func:`hmc_jax.campaign.folder.open_campaign`); yields the manifest found
-    (None for a new folder). A folder of another kind is refused before anything."""
+    (None for a new folder). A folder of another kind is refused before anything.
+    ``what``: the method's name in the refusals (default: from the kind)."""
     out = Path(out)
     kind = ident["kind"]
     if (out / folder.MANIFEST).is_file():
@@ -65,7 +83,7 @@ def open_folder(out: Path, ident: dict, study_text: str, flags: dict):
         if found != kind:
             raise HmcError(f"--out {str(out)!r}: holds a {found} folder, not a {kind} one; "
                            "give a new folder")
-    what = {"search": "search", "rare": "subset simulation"}[kind]
+    what = what or {"search": "search", "rare": "subset simulation"}[kind]
     with folder.open_campaign(out, ident, study_text, folder.command_line(), flags=flags,
                               what=what) as (old, _):
         if (out / BASELINE_CHUNKS).is_dir():

@@ -19,6 +19,14 @@ the same command resumes, to the same rows. Every evaluation is a row of
 margin, ``run``, ``level``, ``chain``), in evaluation order; the failing ones are those
 with ``passed`` false.
 
+The limit state is the draw margin, or with ``--requirement NAME`` that requirement's
+own margin ``margin_NAME`` (failure: it is below 0; the identity then holds
+``limit_state``). ``--method form`` estimates the same probability by FORM and
+importance sampling at its design point instead (:mod:`hmc_jax.robust.rare_form`); the
+identity of such a folder holds ``method = "form"`` (a subset-simulation folder's has
+no ``method``, as before the option existed), and a folder of the other method is
+refused naming ``--method``.
+
 The rows are not a random sample of the dispersions (the chains concentrate near the
 failure domain): their pass rate is not a probability; the estimate is.
 """
@@ -33,17 +41,22 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..campaign import folder
 from ..errors import CampaignError
 from ..study import Study, loads, read_text
 from . import lockstep, output, subset
 from .evaluate import Evaluator
+from .search import objective_name
 from .space import Space
 
 DEFAULT_PER_LEVEL, DEFAULT_P0, DEFAULT_BUDGET = 500, 0.1, 100_000
+#: ``--method``: subset simulation (the default) or FORM with importance sampling
+METHODS = ("subset", "form")
 #: the flags that set each identity key, for the message refusing another run's folder
 FLAGS = {"seed": "--seed", "chunk": "--per-level × --p0", "budget": "--budget",
          "per_level": "--per-level", "p0": "--p0", "target_cov": "--target-cov",
-         "max_levels": "max_levels", "study_sha256": "the study", "study_name": "the study"}
+         "max_levels": "max_levels", "limit_state": "--requirement", "method": "--method",
+         "study_sha256": "the study", "study_name": "the study"}
 
 
 def check_arguments(study, target_cov, per_level, p0, budget, seed):
@@ -77,32 +90,66 @@ def _level_dict(lv) -> dict:
             for k, v in asdict(lv).items()}
 
 
+def default_out(study: Study, method: str = "subset", requirement: str | None = None) -> Path:
+    """``runs/<name>-rare``, ``-form`` for FORM, ``-<requirement>`` for one's own margin."""
+    return Path("runs") / (f"{study.study.name}-rare" + ("-form" if method == "form" else "")
+                           + (f"-{requirement}" if requirement else ""))
+
+
+def check_method(out: Path, method: str) -> None:
+    """CampaignError naming ``--method`` for an unknown method, or a folder ``out`` that
+    holds a run of the other method (read without the lock, before anything runs)."""
+    if method not in METHODS:
+        raise CampaignError(f"--method = {method!r}: must be one of {', '.join(METHODS)}")
+    man = folder.read_manifest(out) if (Path(out) / folder.MANIFEST).is_file() else None
+    ident = (man or {}).get("identity", {})
+    if man is not None and ident.get("kind") == "rare":
+        found = ident.get("method", "subset")
+        if found != method:
+            raise CampaignError(f"--method = {method!r}: --out {str(out)!r} holds a rare "
+                                f"folder of --method {found}, which is not resumed as "
+                                f"--method {method}; give a new folder (or repeat its "
+                                f"command, with --method {found})")
+
+
 def run_rare(study_path, out=None, *, target_cov: float = 0.2, per_level: int | None = None,
              p0: float | None = None, budget: int | None = None, seed: int | None = None,
              max_levels: int = 20, progress: bool = True, study: Study | None = None,
-             text: str | None = None) -> Path:
-    """Estimate p_f and write (or resume) the folder (default ``runs/<name>-rare``);
-    returns it. ``study``/``text``: the study already read, else read once."""
+             text: str | None = None, method: str = "subset",
+             requirement: str | None = None) -> Path:
+    """Estimate p_f and write (or resume) the folder (default :func:`default_out`);
+    returns it. ``study``/``text``: the study already read, else read once. ``method``:
+    one of :data:`METHODS`; ``requirement``: the limit state is that requirement's own
+    margin instead of the draw margin."""
     study_path = Path(study_path)
     if study is None:
         text = read_text(study_path)
         study = loads(text, str(study_path))
     space = Space.of(study)
+    column = objective_name(study, None, requirement)
+    out = Path(out) if out is not None else default_out(study, method, requirement)
+    check_method(out, method)
+    if method == "form":
+        from .rare_form import run_form
+        return run_form(study_path, out, study, text, target_cov=target_cov,
+                        per_level=per_level, p0=p0, budget=budget, seed=seed, column=column,
+                        progress=progress)
     target_cov, n, p0, budget, seed = check_arguments(study, target_cov, per_level, p0,
                                                       budget, seed)
-    out = Path(out) if out is not None else Path("runs") / f"{study.study.name}-rare"
     chains = int(round(n * p0))
+    # limit_state only when it is not the draw margin: older folders keep their identity
+    extra = {} if column == "margin" else {"limit_state": column}
     ident = output.identity("rare", study, seed, chains, budget=budget, per_level=n, p0=p0,
-                            target_cov=target_cov, max_levels=max_levels)
+                            target_cov=target_cov, max_levels=max_levels, **extra)
     with output.open_folder(out, ident, text, FLAGS) as old:
         if output.complete(old):
             return out
         return _rare(out, study, study_path, space, ident, target_cov, n, p0, budget, seed,
-                     chains, max_levels, progress)
+                     chains, max_levels, progress, column)
 
 
 def _rare(out, study, study_path, space, ident, target_cov, n, p0, budget, seed, chains,
-          max_levels, progress) -> Path:
+          max_levels, progress, column="margin") -> Path:
     bar = None
     if progress:
         from tqdm import tqdm
@@ -120,7 +167,7 @@ def _rare(out, study, study_path, space, ident, target_cov, n, p0, budget, seed,
         rows.insert(3, "level", level)
         rows.insert(4, "chain", chain)
         frames.append(rows)
-        return rows["margin"].to_numpy(float)
+        return rows[column].to_numpy(float)
 
     # runs seed, seed + 1, … until the pooled CoV reaches the target (or a run stops
     # short, or the budget), several in flight so that a plateau level's batches are full
@@ -145,10 +192,12 @@ def _rare(out, study, study_path, space, ident, target_cov, n, p0, budget, seed,
         "identity": ident,
         "study_file": str(study_path),
         "rare": {"method": "subset simulation (Au & Beck 2001), modified Metropolis",
-                 "probability": p, "cov": cov, "interval": list(ci), "confidence": 0.95,
+                 "limit_state": column, "probability": p, "cov": cov,
+                 "interval": list(ci), "confidence": 0.95,
                  "target_cov": target_cov, "reached_target": bool(cov <= target_cov),
                  "per_level": n, "p0": p0, "budget": budget, "evaluations": len(rows),
-                 "failing": int((~rows["passed"]).sum()), "space": list(space.names),
+                 "failing": int((~(rows[column].to_numpy(float) >= 0)).sum()),
+                 "space": list(space.names),
                  "seconds": time.perf_counter() - t0, "simulated": ev.flown,
                  "batches": pool.batches,
                  "cancelled": [{"run": len(runs) + i, "seed": seed + len(runs) + i,

@@ -23,6 +23,12 @@ figure.
 The folder is written as the search runs (:mod:`hmc_jax.robust.output`): killed, the
 same command resumes it from its stored generations, to the same rows.
 
+``--refine`` (:mod:`hmc_jax.robust.refine`): after the search, L-BFGS-B on the
+objective's gradient (flights with derivatives) from the best point, at most
+``--refine-budget`` flights, into ``refine.parquet`` and ``refine.json`` beside the
+search's own files (its identity and rows unchanged: a finished search can be refined
+by the same command with ``--refine``).
+
 The rows of a search are not a random sample of the dispersions: its pass rate is not
 a probability (the report says so).
 """
@@ -117,10 +123,13 @@ def run_search(study_path, out=None, *, budget: int, population: int | None = No
                seed: int | None = None, stop_at_failure: bool = False,
                baseline: bool = True, progress: bool = True, objective: str | None = None,
                requirement: str | None = None, study: Study | None = None,
-               text: str | None = None) -> Path:
+               text: str | None = None, refine: bool = False,
+               refine_budget: int | None = None) -> Path:
     """Run (or resume) the search and write its folder (default
     ``runs/<name>-search``); returns it. ``study``/``text``: the study already read
-    (a caller that checked it), else read once from ``study_path``."""
+    (a caller that checked it), else read once from ``study_path``. ``refine``: then
+    refine its best point (:func:`hmc_jax.robust.refine.run_refine`, at most
+    ``refine_budget`` flights)."""
     study_path = Path(study_path)
     if study is None:
         text = read_text(study_path)
@@ -128,15 +137,23 @@ def run_search(study_path, out=None, *, budget: int, population: int | None = No
     space = Space.of(study)
     budget, pop, seed = check_arguments(study, budget, population, seed)
     column = objective_name(study, objective, requirement)
+    if refine:
+        from . import refine as refine_mod
+        refine_budget = refine_mod.check_arguments(study, column, refine_budget)
+    elif refine_budget is not None:
+        raise CampaignError(f"--refine-budget = {refine_budget!r} without --refine: give "
+                            "--refine too, or leave --refine-budget out")
     default = f"{study.study.name}-search" + (f"-{requirement}" if requirement else "")
     out = Path(out) if out is not None else Path("runs") / default
     ident = output.identity("search", study, seed, pop, budget=budget, objective=column,
                             stop_at_failure=bool(stop_at_failure), baseline=bool(baseline))
     with output.open_folder(out, ident, text, FLAGS) as old:
-        if output.complete(old):
-            return out
-        return _search(out, study, study_path, space, ident, column, budget, pop, seed,
-                       stop_at_failure, baseline, progress)
+        if not output.complete(old):
+            _search(out, study, study_path, space, ident, column, budget, pop, seed,
+                    stop_at_failure, baseline, progress)
+        if refine:
+            refine_mod.run_refine(out, study, column, refine_budget, seed, progress)
+        return out
 
 
 def _search(out, study, study_path, space, ident, column, budget, pop, seed,

@@ -1,0 +1,284 @@
+"""``hmc-jax rare --method form`` (robust.rare_form): FORM by improved HL-RF on the
+margin's forward-mode derivatives, then importance sampling at the design point, on
+tests/data/rare_tiny.toml (p_f of order 1e-2: the commanded elevator passes its 30°
+bound when alpha(0) is about 2.3 standard deviations high, the study's own comment);
+the chain rule from standard normal and search coordinates to the dispersed values
+against central differences of the draw table; bad input.
+
+One derivative program (batch 4, HL-RF's line search) and one plain program (batch 50,
+the importance sampling batch) are compiled for the whole module.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from hmc_jax.analysis.report import write_report
+from hmc_jax.campaign.draws import table_of_points
+from hmc_jax.cli import main
+from hmc_jax.study import load, loads, read_text
+from hmc_jax.robust.space import Space
+
+DATA = Path(__file__).parent / "data"
+TINY_RARE = DATA / "rare_tiny.toml"
+BATCH = 50  # rare_tiny's chunk: the importance sampling batch
+FORM_ARGS = ["--method", "form", "--per-level", str(BATCH), "--target-cov", "0.5", "--quiet"]
+
+
+# --- the chain rule d value / d coordinate --------------------------------------------
+
+def _three_kinds() -> object:
+    """rare_tiny with a normal, a uniform and its truncnormal dispersion."""
+    text = read_text(TINY_RARE).replace(
+        'disturbance_pitch_rad_s2 = { dist = "uniform", lo = 0.5, hi = 1.5 }',
+        'disturbance_pitch_rad_s2 = { dist = "normal", mean = 1.0, std = 0.2 }\n'
+        'disturbance_frequency_rad_s = { dist = "uniform", lo = 0.1, hi = 0.3 }')
+    st = loads(text)
+    assert sorted(Space.of(st).dists) == ["normal", "truncnormal", "uniform"]
+    return st
+
+
+def _central(study, space, to_unit, x, h):
+    """Central differences of the draw table's values in each coordinate (diagonal)."""
+    def values(y):
+        return table_of_points(study, to_unit(y), np.arange(len(y)))[list(space.names)] \
+            .to_numpy(float)
+    return np.stack([(values(x + h * e) - values(x - h * e))[:, j] / (2 * h)
+                     for j, e in enumerate(np.eye(space.d))], axis=1)
+
+
+def test_normal_derivative_matches_differences_of_the_draw_table():
+    """dp/dz at standard normal points (u = Φ(z)) against central differences of
+    table_of_points (the samplers' inverse CDFs), out to |z| = 4: relative 1e-6."""
+    st = _three_kinds()
+    sp = Space.of(st)
+    z = np.random.default_rng(3).uniform(-4.0, 4.0, (40, sp.d))
+    fd = _central(st, sp, sp.from_normal, z, 1e-5)
+    assert np.all(fd > 0)
+    np.testing.assert_allclose(sp.normal_derivative(z), fd, rtol=1e-6)
+
+
+def test_search_derivative_matches_differences_of_the_draw_table():
+    """dp/dy in the search box against central differences, |y| ≤ 3 for the normal
+    coordinates (farther out Φ(y) rounds: the differences, not the map, lose digits)."""
+    st = _three_kinds()
+    sp = Space.of(st)
+    lo, hi = sp.search_bounds()
+    lo, hi = np.maximum(lo, -3.0), np.minimum(hi, 3.0)
+    y = lo + (hi - lo) * np.random.default_rng(4).uniform(0.01, 0.99, (40, sp.d))
+    fd = _central(st, sp, sp.from_search, y, 1e-5)
+    np.testing.assert_allclose(sp.search_derivative(y), fd, rtol=1e-6)
+
+
+# --- the limit state's gradient, and a start nothing moves -------------------------------
+
+def _derivatives(column):
+    """Two synthetic rows of rare_tiny (4 requirements, 2 coefficients): an ok one held
+    by input_de, a diverged one."""
+    from hmc_jax.robust.derivatives import Differentiator
+    diff = Differentiator(load(TINY_RARE), 11, 4, column, flag="--method form")
+    rows = pd.DataFrame({"status": ["ok", "diverged"], "margin": [0.2, -np.inf],
+                         "margin_requirement": ["input_de", "status"],
+                         "margin_alpha_tracking": [0.5, -np.inf],
+                         "margin_input_de": [0.2, -np.inf]})
+    J = np.arange(16.0).reshape(2, 4, 2)
+    J[1] = np.nan
+    return diff, rows, J
+
+
+def test_the_gradient_is_the_active_requirement_s():
+    diff, rows, J = _derivatives("margin")
+    assert diff.requirements == ("alpha_tracking", "input_de", "rate_wy", "alpha_bound")
+    g, grad = diff.limit_state(rows, J)
+    assert g[0] == 0.2 and g[1] == -np.inf
+    np.testing.assert_array_equal(grad[0], J[0, 1])  # input_de's row
+    assert np.isnan(grad[1]).all()
+    diff, rows, J = _derivatives("margin_alpha_tracking")
+    g, grad = diff.limit_state(rows, J)
+    assert g[0] == 0.5
+    np.testing.assert_array_equal(grad[0], J[0, 0])
+
+
+def test_a_start_no_coefficient_moves_is_refused_naming_the_requirement():
+    from hmc_jax.errors import CampaignError
+    from hmc_jax.robust.derivatives import Derivatives, check_moves
+    diff, rows, J = _derivatives("margin")
+    J[0, 1] = 0.0   # input_de, which holds the margin, moves with nothing
+    J[0, 3] = 0.0
+    g, grad = diff.limit_state(rows, J)
+    d = Derivatives(rows, g, grad, J, "margin", diff.requirements)
+    with pytest.raises(CampaignError, match=r"--method form: at z = 0 the margin \(0.2\) "
+                       r"is held by requirement 'input_de'.*--requirement NAME.*: "
+                       r"alpha_tracking, rate_wy$"):
+        check_moves(d, 0, "--method form", "z = 0")
+    check_moves(d, 1, "--method form", "z = 0")  # not ok: no gradient, not refused here
+    J[0, 1] = 1e-30  # moved, however little
+    d = Derivatives(rows, *diff.limit_state(rows, J), J, "margin", diff.requirements)
+    check_moves(d, 0, "--method form", "z = 0")
+
+
+# --- end to end --------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def form_folder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("form") / "rare-form"
+    assert main(["rare", str(TINY_RARE), *FORM_ARGS, "--out", str(out)]) == 0
+    return out
+
+
+def test_form_writes_the_design_point_and_the_estimate(form_folder):
+    res = json.loads((form_folder / "form.json").read_text())
+    man = json.loads((form_folder / "manifest.json").read_text())
+    assert man["status"] == "complete" and man["identity"]["method"] == "form"
+    assert math.isfinite(res["beta"]) and res["beta"] > 0  # the nominal flight passes
+    assert res["pf_form"] == pytest.approx(0.5 * math.erfc(res["beta"] / math.sqrt(2)))
+    # the failure is alpha(0) high (the study's comment): the design point is there, and
+    # alpha(0) carries nearly all the importance
+    dp = res["design_point"]
+    assert dp["z"]["initial_alpha_deg"] > 1.0 and dp["values"]["initial_alpha_deg"] > 5.7
+    assert abs(res["alpha"]["initial_alpha_deg"]) > 0.8
+    assert dp["distance"] == pytest.approx(abs(res["beta"]))
+    assert res["derivative_evaluations"] >= 1 + res["iterations"]
+    assert res["stopped"] in ("converged", "max_iter", "zero_gradient", "nonfinite",
+                              "line_search")
+    s = res["importance_sampling"]
+    assert s["converged"] and 0 < s["cov"] <= 0.5 and s["failures"] > 0
+    assert s["interval"][0] < s["probability"] < s["interval"][1]
+    assert 1e-3 < s["probability"] < 1e-1  # p_f of order 1e-2 (subset simulation, MC)
+    rows = pd.read_parquet(form_folder / "draws.parquet")
+    assert len(rows) == s["samples"] and len(rows) % BATCH == 0
+    assert rows["draw"].tolist() == list(range(len(rows)))
+    assert int((rows["margin"] < 0).sum()) == s["failures"]
+    # the estimate is the weighted failure rate of the rows
+    w = np.where(rows["margin"] < 0, rows["weight"], 0.0)
+    assert w.mean() == pytest.approx(s["probability"], rel=1e-12)
+
+
+def test_report_of_a_form_folder(form_folder, tmp_path):
+    paths = write_report(form_folder, tmp_path / "report")
+    md = paths["md"].read_text()
+    res = json.loads((form_folder / "form.json").read_text())
+    assert f"β = {res['beta']:.4g}" in md and "p_f(FORM) = Φ(−β)" in md
+    assert "Importance sampling at the design point: failure probability" in md
+    assert f"Flights used: {res['derivative_evaluations']} with derivatives" in md
+    assert "initial_alpha_deg = " in md and "FORM design point" in md
+    assert "form" in json.loads(paths["json"].read_text())["figures"]
+
+
+def test_form_resumes_from_its_stored_batches(form_folder, tmp_path):
+    """Killed after the importance sampling batches were stored: the rerun finds the same
+    design point again (HL-RF reruns) and reads every batch instead of flying it."""
+    out = tmp_path / "resumed"
+    shutil.copytree(form_folder, out)
+    for name in ("draws.parquet", "form.json"):
+        (out / name).unlink()
+    man = json.loads((out / "manifest.json").read_text())
+    (out / "manifest.json").write_text(json.dumps({"identity": man["identity"],
+                                                   "status": "created"}))
+    assert main(["rare", str(TINY_RARE), *FORM_ARGS, "--out", str(out)]) == 0
+    again = json.loads((out / "manifest.json").read_text())["rare"]
+    assert again["simulated"] == 0
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "draws.parquet"),
+                                  pd.read_parquet(form_folder / "draws.parquet"))
+
+
+def test_a_folder_of_the_other_method_is_refused_naming_method(form_folder, tmp_path,
+                                                               capsys):
+    before = sorted(p.name for p in form_folder.iterdir())
+    assert main(["rare", str(TINY_RARE), "--out", str(form_folder), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--method" in err and "form" in err, err
+    assert sorted(p.name for p in form_folder.iterdir()) == before
+    # a subset-simulation folder (its identity has no method) is not resumed as FORM
+    sub = tmp_path / "subset"
+    sub.mkdir()
+    (sub / "manifest.json").write_text(json.dumps({"identity": {"kind": "rare", "seed": 11},
+                                                   "status": "created"}))
+    assert main(["rare", str(TINY_RARE), *FORM_ARGS, "--out", str(sub)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--method subset" in err, err
+    assert sorted(p.name for p in sub.iterdir()) == ["manifest.json"]
+
+
+def test_form_of_one_requirement(tmp_path):
+    """``--requirement input_de`` (the elevator bound, rare_tiny's failure mode): the
+    limit state is its own margin; the default folder name says so."""
+    out = tmp_path / "one"
+    assert main(["rare", str(TINY_RARE), *FORM_ARGS, "--requirement", "input_de", "--out",
+                 str(out)]) == 0
+    res = json.loads((out / "form.json").read_text())
+    man = json.loads((out / "manifest.json").read_text())
+    assert res["limit_state"] == "margin_input_de" == man["identity"]["limit_state"]
+    assert res["beta"] > 0 and res["design_point"]["z"]["initial_alpha_deg"] > 1.0
+    rows = pd.read_parquet(out / "draws.parquet")
+    fail = rows["margin_input_de"] < 0
+    assert int(fail.sum()) == res["importance_sampling"]["failures"]
+    assert np.mean(np.where(fail, rows["weight"], 0.0)) == pytest.approx(
+        res["importance_sampling"]["probability"], rel=1e-12)
+    from hmc_jax.robust.rare import default_out
+    assert default_out(load(TINY_RARE), "form", "input_de").name == "rare_tiny-rare-form-input_de"
+
+
+def test_subset_simulation_of_one_requirement(tmp_path):
+    """``rare --requirement input_de`` (subset simulation, 50 chains: the importance
+    sampling's batch size, no new program): the limit state is that margin, named in
+    the identity and the manifest; the failing samples are those below 0 in it."""
+    from hmc_jax.robust.rare import run_rare
+    out = run_rare(TINY_RARE, tmp_path / "subset", per_level=200, p0=0.25, target_cov=0.9,
+                   budget=2000, requirement="input_de", progress=False)
+    man = json.loads((out / "manifest.json").read_text())
+    r = man["rare"]
+    assert man["identity"]["limit_state"] == r["limit_state"] == "margin_input_de"
+    assert "method" not in man["identity"]  # a subset folder's identity, as before
+    rows = pd.read_parquet(out / "draws.parquet")
+    assert r["failing"] == int((rows["margin_input_de"] < 0).sum()) > 0
+    assert 1e-3 < r["probability"] < 1e-1
+
+
+# --- bad input -------------------------------------------------------------------------
+
+def _noisy(tmp_path) -> Path:
+    text = read_text(TINY_RARE).replace(
+        'disturbance_pitch_rad_s2 = { dist = "uniform", lo = 0.5, hi = 1.5 }',
+        'disturbance_pitch_rad_s2 = { dist = "uniform", lo = 0.5, hi = 1.5 }\n'
+        'noise_variance_deg2 = { dist = "uniform", lo = 0.0, hi = 1e-4 }')
+    path = tmp_path / "noisy.toml"
+    path.write_text(text, encoding="utf-8")
+    assert "noise_variance_deg2" in load(path).dispersions.random_names()
+    return path
+
+
+BAD = [
+    (["--method", "nope"], "--method"),
+    (["--method", "form", "--p0", "0.1"], "--p0"),
+    (["--method", "form", "--per-level", "1"], "--per-level"),
+    (["--method", "form", "--budget", "10", "--per-level", "50"], "--budget"),
+    (["--method", "form", "--target-cov", "0"], "--target-cov"),
+    (["--method", "form", "--requirement", "nope"], "--requirement"),
+    (["--requirement", "nope"], "--requirement"),
+]
+
+
+@pytest.mark.parametrize("args, flag", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_arguments_exit_2_naming_the_flag(args, flag, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(["rare", str(TINY_RARE), *args, "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and flag in err, err
+    assert not out.exists()
+
+
+def test_form_refuses_a_noise_level_dispersion(tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(["rare", str(_noisy(tmp_path)), *FORM_ARGS, "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err, err
+    assert re.search(r"--method form.*noise_variance_deg2", err), err
+    assert not out.exists()
