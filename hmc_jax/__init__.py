@@ -26,7 +26,8 @@ tests/test_layers.py checks it and this map against the tree.
     · ``_api`` ``robust_gain`` · ``_cvxpy`` the reference (DPP) · ``_result`` statuses
     and certificates · ``_jax_problem``, ``_jax_basis`` (the affine basis in closed
     form), ``_jax_linalg``, ``_jax_ipm``, ``_jax_batch``, ``_jax_api`` the JAX interior
-    point · ``_jax_track`` path following across steps · ``_kernel`` the C++ CPU
+    point · ``_jax_track`` path following across steps · ``_jax_implicit`` the
+    steps' derivative by the implicit function theorem · ``_kernel`` the C++ CPU
     kernel of both iterations through ``jax.ffi`` (built on first use)
 - ``loops``        the two closed loops and what they share
     ``settings`` study → radian settings of both loops · ``controller`` one channel's
@@ -38,19 +39,24 @@ tests/test_layers.py checks it and this map against the tree.
     table and the engine's batched inputs · ``folder`` the folder protocol ·
     ``chunks`` a chunk (or one draw) through the engine · ``records`` outcome → rows ·
     ``plan`` the campaign as chunk tasks (pure, run anywhere) · ``executors``
-    in-process or Dask workers · ``run`` the ``hmc-jax campaign`` driver
+    in-process or Dask workers · ``run`` the ``hmc-jax campaign`` driver ·
+    ``gradients`` per-draw derivatives of every margin (forward mode, ``--gradients``)
 - ``analysis``     what is read back
     ``metrics`` single-run metrics · ``statistics`` campaign statistics and intervals ·
     ``report`` HTML/Markdown/JSON report · ``regions`` where each requirement fails
     (a depth-2 tree) · ``compare`` two campaigns · ``replay`` one draw rerun ·
     ``plots`` single-run figures · ``tables`` · ``robust_report`` the figures of the
-    margin, the search, subset simulation and the margin against scale
+    margin, the search, subset simulation and the margin against scale ·
+    ``local_sensitivity`` a ``--gradients`` campaign's normalised derivatives beside PRCC
 - ``robust``       where does it fail (docs/rare-events.md)
     ``space`` the dispersion space as search and standard normal coordinates ·
     ``evaluate`` points → rows through the engine · ``cmaes`` CMA-ES over a box ·
     ``subset`` subset simulation · ``lockstep`` its independent runs in full batches ·
     ``search``, ``rare``, ``margin`` the commands ·
-    ``worst`` the worst case of every requirement · ``output`` their resumable folders
+    ``worst`` the worst case of every requirement · ``output`` their resumable folders ·
+    ``form`` HL-RF and importance sampling · ``derivatives`` margin gradients in the
+    search and normal coordinates · ``rare_form`` ``rare --method form`` ·
+    ``refine`` ``search --refine`` (L-BFGS-B)
 - ``runner``, ``cli``  the ``hmc-jax run`` writer and the command line on top
 - ``errors`` every exception · ``enums`` statuses as data under jit · ``files``
   atomic writes · ``interrupt`` Ctrl-C and SIGTERM · ``safe`` square roots,

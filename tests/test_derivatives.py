@@ -11,6 +11,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given
+from hypothesis import settings as settings_h
+from hypothesis import strategies as st_h
+from hypothesis.extra import numpy as hnp
 
 from hmc_jax import safe, lmi, study as S
 from hmc_jax.campaign import draws as D, gradients as G
@@ -144,6 +148,63 @@ def test_closed_loop_margin_derivatives_are_finite_and_match_central_differences
     assert len(rel) >= 10
     assert np.mean(same) >= 0.9, np.mean(same)
     assert np.median(rel) <= 0.3, np.median(rel)
+
+
+@settings_h(max_examples=4, deadline=None, derandomize=True,
+            suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(u=hnp.arrays(np.float64, (4, 3), elements=st_h.floats(0.0, 1.0)))
+def test_margin_derivatives_are_finite_anywhere_in_the_box(tiny, jac, u):
+    """At random points of mc_tiny's box (4 draws × 3 coefficients per example, the same
+    compiled program as above): every derivative of every ok draw is finite, and the
+    α bound's row is exactly 0 (max |α| is the initial 5°, attained at step 0, before
+    any coefficient acts: the derivative of a maximum is that of its attaining step)."""
+    st, setup, _, _ = tiny
+    names = jac[0]
+    table = D.table_of_points(st, u, np.arange(4))
+    batch = D.engine_draws(st, table, seed=st.campaign.seed)
+    out, J = G.jacobian(st, setup, batch, table[list(names)].to_numpy(float), names)
+    ok = np.asarray(out.status) == engine.DRAW_OK
+    assert np.all(np.isfinite(J[ok]))
+    reqs = [r.name for r in requirements(st)]
+    assert np.all(J[ok][:, reqs.index("alpha_bound")] == 0.0)
+    assert np.any(J[ok] != 0.0)
+
+
+@pytest.mark.timeout(900)
+def test_gradients_campaign_writes_the_table_and_the_report_shows_it(tiny, jac, tmp_path):
+    """``run_campaign(..., gradients=True)`` on mc_tiny under ``tracking`` (4 draws in one
+    chunk: the batch the fixture's derivative ran): gradients.parquet holds one row per
+    (draw, requirement) equal to :func:`gradients.jacobian` of the same draws, the
+    identity records ``gradients``, a rerun finds the campaign complete, and the report
+    has the local-sensitivity table, note and figure."""
+    import json
+
+    import pandas as pd
+
+    from hmc_jax.analysis.report import write_report
+    from hmc_jax.campaign.run import run_campaign
+    st, _, _, _ = tiny
+    names, _, _, J = jac
+    path = tmp_path / "tiny_tracking.toml"
+    path.write_text(open(TINY).read().replace('resolve = "every_step"', 'resolve = "tracking"'))
+    out = tmp_path / "camp"
+    run_campaign(path, out, draws=4, chunk=4, gradients=True, progress=False)
+    g = pd.read_parquet(out / "gradients.parquet")
+    reqs = [r.name for r in requirements(st)]
+    assert len(g) == 4 * len(reqs) and list(g.columns) == ["draw", "requirement", *names]
+    got = np.stack([g[g["draw"] == i].set_index("requirement").loc[reqs, list(names)]
+                    .to_numpy() for i in range(4)])
+    np.testing.assert_allclose(got, J, rtol=1e-9, atol=1e-15)
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["identity"]["gradients"] is True
+    run_campaign(path, out, draws=4, chunk=4, gradients=True, progress=False)  # complete
+    assert len(json.loads((out / "manifest.json").read_text())["runs"]) == 2
+    write_report(out)
+    md = (out / "report" / "report.md").read_text()
+    assert "Local sensitivities (∂margin/∂parameter × range width) beside PRCC" in md
+    summ = json.loads((out / "report" / "summary.json").read_text())
+    assert len(summ["local_sensitivity"]) == len(reqs) * len(names)
+    assert "local_sensitivity" in summ["figures"]
 
 
 def _noisy_tiny(tmp_path):

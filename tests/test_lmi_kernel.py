@@ -224,7 +224,7 @@ def test_a_failed_build_leaves_nothing_behind(tmp_path, monkeypatch):
 
 
 def _solver(kernel, **kw):
-    cfg = api.JaxConfig(ipm=SOLVER.ipm._replace(kernel=kernel, **kw))
+    cfg = api.JaxConfig(ipm=SOLVER.ipm._replace(kernel=kernel, **kw), tangent="iterations")
     return jax.jit(jax.vmap(lambda A, B, x, u, y, w: api.solve(_prob(A, B, x, u, y), w, cfg)))
 
 

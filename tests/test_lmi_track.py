@@ -23,8 +23,12 @@ from test_lmi_jax import WU, WX, _numpy_min_eig, paper_instances, paper_kw
 
 N = 12
 GAP = 1e-3
-SOLVER = api.JaxConfig(ipm=ipm.IPMConfig(max_iter=30, unroll=True, warm_gap=GAP))
-TRACK = trk.TrackConfig(iterations=1, gap_target=GAP)
+# tangent="iterations": the jvp tests here differentiate the Newton steps and the
+# solve's iterations themselves (the engine's default, "implicit", is
+# tests/test_derivatives.py's); the primal is the same either way
+SOLVER = api.JaxConfig(ipm=ipm.IPMConfig(max_iter=30, unroll=True, warm_gap=GAP),
+                       tangent="iterations")
+TRACK = trk.TrackConfig(iterations=1, gap_target=GAP, tangent="iterations")
 
 
 def _prob(A, B, x, umax, ymax):

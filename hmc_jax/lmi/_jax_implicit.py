@@ -51,6 +51,36 @@ def check_tangent(tangent: str, where: str) -> None:
         raise ValueError(f"{where} = {tangent!r}: must be one of {', '.join(TANGENTS)}")
 
 
+def _factor(groups, S, Z, a_index: int, unroll: bool, rel: float):
+    """``(solve, Sinv, ok)``: the solve with the HKM Schur complement M at ``(S, Z)``
+    (with ``rel > 0``, with M − (rel/ν)·u e_aᵀ, u = 𝒜*(S⁻¹), by Sherman-Morrison)."""
+    fac, okS = ipm._inv_factors(S, unroll)
+    LiS = [f[0] for f in fac]
+    Sinv = [f[1] for f in fac]
+    solve_M, okM = ipm._chol_solver(ipm._schur(groups, LiS, Z), unroll)
+    if rel <= 0.0:
+        return solve_M, Sinv, okS & okM
+    k = rel / sum(Si.shape[0] * Si.shape[1] for Si in S)
+    z = solve_M(ipm._adj(groups, Sinv))
+    den = 1.0 - k * z[a_index]
+    ok = okS & okM & (jnp.abs(den) > 1e-12)
+    den = jnp.where(ok, den, 1.0)
+
+    def solve(b):
+        y = solve_M(b)
+        return y + z * (k * y[a_index] / den)
+
+    return solve, Sinv, ok
+
+
+def _rhs(groups, v, S, Z, Sinv, mu, a_index: int):
+    """``μ𝒜*(S⁻¹) − c − 𝒜*(S⁻¹ R_p Z)``, R_p = F(v) − S: the Newton system's right side."""
+    c = ipm._e(v.shape[0], a_index, v.dtype)
+    Rp = tuple(Fi - Si for Fi, Si in zip(ipm._ev(groups, v), S))
+    return (mu * ipm._adj(groups, Sinv) - c
+            - ipm._adj(groups, tuple(Si @ R @ Zi for Si, R, Zi in zip(Sinv, Rp, Z))))
+
+
 def direction(groups, v, S, Z, mu, a_index: int, unroll: bool, rel: float = 0.0):
     """``(Δv, ok)``: the HKM Newton direction towards ``S Z = μ I`` at ``(v, S, Z)`` on
     the data ``groups`` (``_jax_track._newton``'s ``dv``), and whether ``S`` and the
@@ -60,22 +90,8 @@ def direction(groups, v, S, Z, mu, a_index: int, unroll: bool, rel: float = 0.0)
     relative gap target, ã = v_a): then dZ gains (rel/ν)·Δv_a·S⁻¹ and the Schur system
     becomes (M − (rel/ν)·u e_aᵀ) Δv = rhs with u = 𝒜*(S⁻¹), solved by Sherman-Morrison
     from two solves with M."""
-    c = ipm._e(v.shape[0], a_index, v.dtype)
-    Rp = tuple(Fi - Si for Fi, Si in zip(ipm._ev(groups, v), S))
-    fac, okS = ipm._inv_factors(S, unroll)
-    LiS = [f[0] for f in fac]
-    Sinv = [f[1] for f in fac]
-    solve, okM = ipm._chol_solver(ipm._schur(groups, LiS, Z), unroll)
-    u = ipm._adj(groups, Sinv)
-    rhs = mu * u - c - ipm._adj(groups, tuple(Si @ R @ Zi for Si, R, Zi in zip(Sinv, Rp, Z)))
-    y = solve(rhs)
-    if rel > 0.0:
-        k = rel / sum(Si.shape[0] * Si.shape[1] for Si in S)
-        z = solve(u)
-        den = 1.0 - k * z[a_index]
-        okM = okM & (jnp.abs(den) > 1e-12)
-        y = y + z * (k * y[a_index] / jnp.where(okM, den, 1.0))
-    return y, okS & okM
+    solve, Sinv, ok = _factor(groups, S, Z, a_index, unroll, rel)
+    return solve(_rhs(groups, v, S, Z, Sinv, mu, a_index)), ok
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4))
@@ -90,16 +106,22 @@ def implicit_point(st, margin: float, a_index: int, unroll: bool, rel: float, da
 
 @implicit_point.defjvp
 def _implicit_point_jvp(st, margin, a_index, unroll, rel, primals, tangents):
+    # At the central point r(v; d) = 0, so d(Δv) = J⁻¹ ∂(rhs)/∂d · ḋ exactly: the
+    # (∂J⁻¹/∂d)·r term vanishes, and the Schur complement is factored once, without
+    # a tangent (its derivative in the data, the costly part, is not formed).
     data, v, S, Z = primals
     v, S, Z = jax.lax.stop_gradient((v, S, Z))
     nu = sum(Si.shape[0] * Si.shape[1] for Si in S)
     mu = rel * jnp.abs(v[a_index]) / nu if rel > 0.0 else ipm._tr(S, Z) / nu
+    groups, _ = affine_blocks(st, jax.lax.stop_gradient(data), margin)
+    solve, Sinv, ok = _factor(groups, S, Z, a_index, unroll, rel)
 
-    def dv_of(d):
-        groups, _ = affine_blocks(st, d, margin)
-        return direction(groups, v, S, Z, mu, a_index, unroll, rel)
+    def rhs_of(d):
+        g, _ = affine_blocks(st, d, margin)
+        return _rhs(g, v, S, Z, Sinv, mu, a_index)
 
-    (_, ok), (t, _) = jax.jvp(dv_of, (data,), (tangents[0],))
+    _, drhs = jax.jvp(rhs_of, (data,), (tangents[0],))
+    t = solve(drhs)
     ok = ok & jnp.all(jnp.isfinite(t))
     return v, jnp.where(ok, t, 0.0)
 
