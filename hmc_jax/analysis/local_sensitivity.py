@@ -108,6 +108,7 @@ def figure(tab: pd.DataFrame):
     """Per moving requirement a panel of median normalised sensitivities with their
     5-95 % bands (a matplotlib Figure), or None."""
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
     reqs = moving(tab)
     if not reqs:
         return None
@@ -129,6 +130,7 @@ def figure(tab: pd.DataFrame):
         ax.set_title(r, fontsize=9)
         ax.set_xlabel("Δ margin across the range", fontsize=8)
         ax.tick_params(axis="x", labelsize=8)
+        ax.xaxis.set_major_locator(MaxNLocator(4))  # long tick labels overlapped
     fig.tight_layout()
     return fig
 
