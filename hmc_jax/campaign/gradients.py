@@ -173,24 +173,26 @@ def gradient_rows(study: Study, setup: EngineSetup, table: pd.DataFrame,
     batch = _draws.engine_draws(study, rows, seed)
     values = rows[list(names)].to_numpy(float)
     _, J = jacobian(study, setup, batch, values, names)
-    reqs = [r.name for r in requirements(study)]
-    n = len(ids)
-    out = pd.DataFrame({"draw": np.repeat(np.asarray(ids, np.int64), len(reqs)),
-                        "requirement": np.tile(reqs, n)})
-    flat = J[:n].reshape(n * len(reqs), len(names))
-    for j, name in enumerate(names):
-        out[name] = flat[:, j]
-    return out
+    return _frame(study, ids, names, J[:len(ids)])
 
 
 def failed_rows(study: Study, ids: Sequence[int], error: str) -> pd.DataFrame:
     """Gradient rows of a chunk whose derivative program raised: NaN, with ``error``."""
-    names, reqs = study.dispersions.random_names(), [r.name for r in requirements(study)]
+    names = study.dispersions.random_names()
+    R = len(requirements(study))
+    return _frame(study, ids, names, np.full((len(ids), R, len(names)), np.nan)).assign(
+        error=error)
+
+
+def _frame(study: Study, ids: Sequence[int], names, J: np.ndarray) -> pd.DataFrame:
+    """One row per (draw, requirement) of ``J`` ((n, R, d)), a column per dispersion."""
+    reqs = [r.name for r in requirements(study)]
+    n = len(ids)
     out = pd.DataFrame({"draw": np.repeat(np.asarray(ids, np.int64), len(reqs)),
-                        "requirement": np.tile(reqs, len(ids))})
-    for name in names:
-        out[name] = np.nan
-    out["error"] = error
+                        "requirement": np.tile(reqs, n)})
+    flat = J.reshape(n * len(reqs), len(names))
+    for j, name in enumerate(names):
+        out[name] = flat[:, j]
     return out
 
 

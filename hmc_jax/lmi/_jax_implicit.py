@@ -53,7 +53,12 @@ def check_tangent(tangent: str, where: str) -> None:
 
 def _factor(groups, S, Z, a_index: int, unroll: bool, rel: float):
     """``(solve, Sinv, ok)``: the solve with the HKM Schur complement M at ``(S, Z)``
-    (with ``rel > 0``, with M − (rel/ν)·u e_aᵀ, u = 𝒜*(S⁻¹), by Sherman-Morrison)."""
+    (``_jax_track._newton``'s system), and whether ``S`` and M factored.
+
+    ``rel > 0``: the target moves with the point, μ = rel·ã/ν (the tracking step's
+    relative gap target, ã = v_a): then dZ gains (rel/ν)·Δv_a·S⁻¹ and the Schur system
+    becomes (M − (rel/ν)·u e_aᵀ) Δv = rhs with u = 𝒜*(S⁻¹), solved by Sherman-Morrison
+    from two solves with M."""
     fac, okS = ipm._inv_factors(S, unroll)
     LiS = [f[0] for f in fac]
     Sinv = [f[1] for f in fac]
@@ -81,26 +86,13 @@ def _rhs(groups, v, S, Z, Sinv, mu, a_index: int):
             - ipm._adj(groups, tuple(Si @ R @ Zi for Si, R, Zi in zip(Sinv, Rp, Z))))
 
 
-def direction(groups, v, S, Z, mu, a_index: int, unroll: bool, rel: float = 0.0):
-    """``(Δv, ok)``: the HKM Newton direction towards ``S Z = μ I`` at ``(v, S, Z)`` on
-    the data ``groups`` (``_jax_track._newton``'s ``dv``), and whether ``S`` and the
-    Schur complement factored.
-
-    ``rel > 0``: the target moves with the point, μ = rel·ã/ν (the tracking step's
-    relative gap target, ã = v_a): then dZ gains (rel/ν)·Δv_a·S⁻¹ and the Schur system
-    becomes (M − (rel/ν)·u e_aᵀ) Δv = rhs with u = 𝒜*(S⁻¹), solved by Sherman-Morrison
-    from two solves with M."""
-    solve, Sinv, ok = _factor(groups, S, Z, a_index, unroll, rel)
-    return solve(_rhs(groups, v, S, Z, Sinv, mu, a_index)), ok
-
-
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4))
 def implicit_point(st, margin: float, a_index: int, unroll: bool, rel: float, data, v, S, Z):
     """``v`` (module docstring: its tangent is the central point's, by the implicit
     function theorem). ``data``: this step's normalised ``LMIData``; ``S``, ``Z``: the
     point's slack and dual blocks, per group of ``affine_blocks``. ``rel``: 0 for a
     converged solve (the point's own μ = tr(SZ)/ν held), the relative gap target for a
-    tracking step (μ = rel·ã/ν, moving with the point: :func:`direction`)."""
+    tracking step (μ = rel·ã/ν, moving with the point: :func:`_factor`)."""
     return v
 
 
@@ -126,4 +118,4 @@ def _implicit_point_jvp(st, margin, a_index, unroll, rel, primals, tangents):
     return v, jnp.where(ok, t, 0.0)
 
 
-__all__ = ["TANGENTS", "check_tangent", "direction", "implicit_point"]
+__all__ = ["TANGENTS", "check_tangent", "implicit_point"]

@@ -374,7 +374,6 @@ def step(problem: JaxProblem, state: TrackState, config: TrackConfig = TrackConf
         v, S, Z, healthy, steps, pivots, gap, rp2 = _kernel_iterate(
             F0f, vals, fp, v, S, Z, healthy, config.iterations, st.a_index, config)
         f0 = jnp.sqrt(jnp.sum(F0f ** 2))
-        blocks = S, Z
     else:
         groups, _ = affine_blocks(st, data, config.margin)
         g_run = cut(groups)
@@ -382,10 +381,9 @@ def step(problem: JaxProblem, state: TrackState, config: TrackConfig = TrackConf
         v, S, Z, healthy, steps, pivots, gap, rp2 = _checked_jax(
             g_run, v, S, Z, healthy, config.iterations, st.a_index, config)
         f0 = jnp.sqrt(sum(jnp.sum(g.F0 ** 2) for g in g_run))
-        blocks = S, Z
     if implicit:
         v = implicit_point(st, config.margin, st.a_index, config.unroll, config.gap_target,
-                           data, v, *blocks)
+                           data, v, S, Z)
     Qn, Yn, an, Xn = unpack(st, v)
     K, okK = spd_solve(Qn, Yn, config.unroll)
     certified = healthy & pivots & okK & jnp.all(jnp.isfinite(K))
