@@ -164,6 +164,10 @@ def test_form_writes_the_design_point_and_the_estimate(form_folder):
     # the estimate is the weighted failure rate of the rows
     w = np.where(rows["margin"] < 0, rows["weight"], 0.0)
     assert w.mean() == pytest.approx(s["probability"], rel=1e-12)
+    wf = rows.loc[rows["margin"] < 0, "weight"].to_numpy()
+    assert s["failing_weight_ess"] == pytest.approx(wf.sum() ** 2 / np.sum(wf ** 2))
+    assert s["largest_weight_share"] == pytest.approx(wf.max() / wf.sum())
+    assert 1.0 <= s["failing_weight_ess"] <= s["failures"]
 
 
 def test_report_of_a_form_folder(form_folder, tmp_path):
@@ -173,13 +177,17 @@ def test_report_of_a_form_folder(form_folder, tmp_path):
     assert f"β = {res['beta']:.4g}" in md and "p_f(FORM) = Φ(−β)" in md
     assert "Importance sampling at the design point: failure probability" in md
     assert f"Flights used: {res['derivative_evaluations']} with derivatives" in md
+    s = res["importance_sampling"]
+    assert (f"the failing samples' weights have an effective size of "
+            f"{s['failing_weight_ess']:.3g} of {s['failures']}") in md
     assert "initial_alpha_deg = " in md and "FORM design point" in md
     assert "form" in json.loads(paths["json"].read_text())["figures"]
 
 
 def test_form_resumes_from_its_stored_batches(form_folder, tmp_path):
-    """Killed after the importance sampling batches were stored: the rerun finds the same
-    design point again (HL-RF reruns) and reads every batch instead of flying it."""
+    """Killed after the importance sampling batches were stored: the rerun runs HL-RF
+    again on the stored derivative flights (none flown) and reads every importance
+    sampling batch instead of flying it: the same design point, the same rows."""
     out = tmp_path / "resumed"
     shutil.copytree(form_folder, out)
     for name in ("draws.parquet", "form.json"):
@@ -190,6 +198,12 @@ def test_form_resumes_from_its_stored_batches(form_folder, tmp_path):
     assert main(["rare", str(TINY_RARE), *FORM_ARGS, "--out", str(out)]) == 0
     again = json.loads((out / "manifest.json").read_text())["rare"]
     assert again["simulated"] == 0
+    first, res = (json.loads((d / "form.json").read_text()) for d in (form_folder, out))
+    assert res["derivative_flights_flown"] == 0 < first["derivative_flights_flown"]
+    assert res["derivative_flights"] == first["derivative_flights"]
+    assert res["design_point"] == first["design_point"] and res["beta"] == first["beta"]
+    stored = sorted(p.name for p in (form_folder / "chunks-derivatives").iterdir())
+    assert len(stored) == first["derivative_calls"] and stored[0].startswith("derivs-000000")
     pd.testing.assert_frame_equal(pd.read_parquet(out / "draws.parquet"),
                                   pd.read_parquet(form_folder / "draws.parquet"))
 

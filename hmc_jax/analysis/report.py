@@ -636,6 +636,7 @@ def _form_part(folder, df, manifest, figs):
             f"{s['failures']} failing"
             + ("" if s["converged"] else
                f" (the target CoV {s['target_cov']:g} was NOT reached)")
+            + _weight_note(s)
             + f". Flights used: {res['derivative_evaluations']} with derivatives (HL-RF, "
             f"{res['derivative_calls']} batches of {res['derivative_batch']}) and "
             f"{s['samples']} of importance sampling. Design point: "
@@ -648,6 +649,21 @@ def _form_part(folder, df, manifest, figs):
             if c in fails.columns]
     return lead, robust_report.form_tables(res) + [
         ("Failing importance samples (lowest first, at most 20)", fails[show])]
+
+
+def _weight_note(s: dict) -> str:
+    """The importance weights' concentration, when form.json has it (older folders do
+    not): a warning when a few failing samples carry the estimate."""
+    ess, share = s.get("failing_weight_ess"), s.get("largest_weight_share")
+    if ess is None or not s["failures"]:
+        return ""
+    note = (f"; the failing samples' weights have an effective size of {ess:.3g} of "
+            f"{s['failures']} (the largest carries {share:.0%})")
+    if ess < 10 or share > 0.3:
+        note += (": a few samples carry the estimate, a sign that the design point is not "
+                 "where most of the failure probability lies (another failure region, or "
+                 "a local design point); compare with subset simulation or Monte Carlo")
+    return note
 
 
 def write_margin_report(folder: Path, out=None) -> dict[str, Path]:

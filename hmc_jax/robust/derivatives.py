@@ -34,10 +34,17 @@ would make it jump); the derivative holds that realisation fixed.
 gradient: the requirement attaining the minimum is plant-independent, such as the
 first step's commanded aileron of the paper's study), naming the requirement and the
 ones the dispersions do move there.
+
+With a ``store`` folder (:meth:`Differentiator.attach`), every batch is a file
+``derivs-A-B.parquet`` there (its rows and, as columns ``d:<requirement>:<coefficient>``,
+its Jacobian per unit of value), written whole as it finishes and read back on a rerun
+that asks for the same points (refused if it holds others): the derivative flights of a
+killed FORM run are not flown again (:mod:`hmc_jax.robust.rare_form`).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -45,8 +52,11 @@ import pandas as pd
 
 from ..campaign import draws as _draws, records
 from ..campaign.gradients import check_differentiable, jacobian
+from ..campaign.folder import read_parquet
 from ..errors import CampaignError
+from ..files import write_parquet
 from ..loops.settings import engine_setup
+from .evaluate import check_stored
 from ..study.requirements import MARGIN_PREFIX, STATUS_REQUIREMENT, requirements
 
 
@@ -84,8 +94,25 @@ class Differentiator:
                              f"{[MARGIN_PREFIX + r for r in self.requirements]}")
         self._setup = setup
         self.count = int(first)  # the next row's draw index
-        self.flown = 0   # simulations run, padding copies included
-        self.batches = 0
+        self.flown = 0   # simulations this process ran, padding copies included
+        self.batches = 0  # batches evaluated (flown or read from the store)
+        self.store: Path | None = None
+        self._write = False
+        # batches flown while attached read-only, written by attach(write=True)
+        self._pending: list[tuple[str, pd.DataFrame]] = []
+
+    def attach(self, store: str | Path, write: bool = True) -> None:
+        """Read stored batches from ``store`` from now on and, with ``write``, store every
+        batch flown there; ``write=False`` (before the caller holds the folder's lock)
+        reads only and holds the batches flown, which ``write=True`` then writes."""
+        self.store, self._write = Path(store), bool(write)
+        if not write:
+            return
+        self.store.mkdir(parents=True, exist_ok=True)
+        for name, table in self._pending:
+            if not (self.store / name).exists():
+                write_parquet(self.store / name, table)
+        self._pending.clear()
 
     @property
     def setup(self):
@@ -124,7 +151,31 @@ class Differentiator:
 
     def _batch(self, table: pd.DataFrame, part: list[int]):
         """``(rows, J (n, R, d) per unit of value)`` of the rows of ``table`` (evaluations
-        ``part``), one batch padded with copies of its first row."""
+        ``part``), flown or read from the store (module docstring)."""
+        name = f"derivs-{part[0]:06d}-{part[-1]:06d}.parquet"
+        keys = [f"d:{r}:{m}" for r in self.requirements for m in self.names]
+        n, R, d = len(part), len(self.requirements), len(self.names)
+        path = None if self.store is None else self.store / name
+        self.batches += 1
+        if path is not None and path.exists():
+            stored = read_parquet(path)
+            check_stored(path, stored, part, list(self.names),
+                         table[list(self.names)].to_numpy(float))
+            J = stored[keys].to_numpy(float).reshape(n, R, d)
+            return stored.drop(columns=keys), J
+        rows, J = self._fly(table, part)
+        both = pd.concat([rows, pd.DataFrame(J.reshape(n, R * d), columns=keys)], axis=1)
+        if path is None:
+            return rows, J
+        if not self._write:
+            self._pending.append((name, both))
+            return rows, J
+        write_parquet(path, both)
+        both = read_parquet(path)  # as a resumed run reads it, dtypes included
+        return both.drop(columns=keys), both[keys].to_numpy(float).reshape(n, R, d)
+
+    def _fly(self, table: pd.DataFrame, part: list[int]):
+        """One batch through the engine, padded with copies of its first row."""
         n, R, d = len(part), len(self.requirements), len(self.names)
         sub = table.iloc[list(range(n)) + [0] * (self.batch - n)].reset_index(drop=True)
         try:
@@ -141,7 +192,6 @@ class Differentiator:
             rows = records.with_margin(rows, self.study)
             J = np.full((n, R, d), np.nan)
         self.flown += self.batch
-        self.batches += 1
         rows.insert(1, "seed", self.seed)
         rows["batch_size"] = self.batch
         rows["batch_index"] = np.arange(n)

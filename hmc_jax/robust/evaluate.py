@@ -86,11 +86,19 @@ class Evaluator:
                       part: list[int]) -> None:
         """The stored batch must hold exactly the draws and parameter values asked for."""
         names = [c for c in self.study.dispersions.names() if c in rows.columns]
-        want = table.set_index("draw").loc[part, names].to_numpy(float)
-        same = (rows["draw"].tolist() == part and
-                np.array_equal(rows[names].to_numpy(float), want, equal_nan=True))
-        if not same:
-            raise CampaignError(
-                f"{str(path)!r} holds other points than this run evaluates as draws "
-                f"{part[0]}..{part[-1]}: the folder holds rows of another run (another "
-                "hmc_jax version or a changed file); rerun into a new folder")
+        check_stored(path, rows, part, names,
+                     table.set_index("draw").loc[part, names].to_numpy(float))
+
+
+def check_stored(path: Path, rows: pd.DataFrame, part: list[int], names: list[str],
+                 want: np.ndarray) -> None:
+    """CampaignError unless the batch ``rows`` read from ``path`` holds evaluations
+    ``part`` (its ``draw`` column) at the parameter values ``want`` (columns ``names``):
+    a stored batch of another run is refused, never used."""
+    same = (rows["draw"].tolist() == part and
+            np.array_equal(rows[names].to_numpy(float), want, equal_nan=True))
+    if not same:
+        raise CampaignError(
+            f"{str(path)!r} holds other points than this run evaluates as draws "
+            f"{part[0]}..{part[-1]}: the folder holds rows of another run (another "
+            "hmc_jax version or a changed file); rerun into a new folder")

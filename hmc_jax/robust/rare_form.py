@@ -36,10 +36,13 @@ The folder (:mod:`hmc_jax.robust.output`, kind ``rare``, identity with ``method 
 ``draws.parquet`` holds the importance sampling rows in evaluation order (parameters,
 ``z_NAME``, metrics, margins, ``weight`` = φ(z)/φ(z − z*), ``batch``), so ``report``,
 ``replay`` and ``compare`` read it; ``form.json`` the design point and the estimate
-(:func:`run_form`). Resuming: the importance sampling batches are stored as they finish
-and read back on a rerun; the HL-RF part is not stored, it runs again (deterministic:
-the same flights give the same design point, hence the same importance sampling draws,
-which the Evaluator checks against the stored batches).
+(:func:`run_form`). Resuming: the HL-RF derivative flights (``chunks-derivatives/``) and the
+importance sampling batches (``chunks/``) are stored as they finish and read back on a
+rerun, which runs HL-RF again from the start on the stored values (deterministic: the
+same points give the same design point, hence the same importance sampling draws, each
+stored batch checked to hold the very points asked for). The start's derivative flights
+are flown before the folder is opened (the refusal of a start that nothing moves writes
+nothing) and stored once it is.
 
 The rows are not a random sample of the dispersions (they crowd about z*): their pass
 rate is not a probability; the weighted estimate is.
@@ -56,7 +59,7 @@ import pandas as pd
 
 from ..campaign.draws import table_of_points
 from ..errors import CampaignError
-from ..files import write_json
+from ..files import remove_stale_temporaries, write_json
 from ..study import Study
 from . import form, output
 from .derivatives import Differentiator, check_moves
@@ -64,6 +67,8 @@ from .evaluate import Evaluator
 from .space import Space
 
 FORM_FILE = "form.json"
+#: the HL-RF derivative flights' batch files (:class:`~hmc_jax.robust.derivatives.Differentiator`)
+DERIVATIVE_CHUNKS = "chunks-derivatives"
 DEFAULT_BATCH, DEFAULT_BUDGET = 100, 100_000
 #: HL-RF settings (:func:`hmc_jax.robust.form.hlrf`), part of the folder's identity
 HLRF_TOL, HLRF_MAX_ITER, HLRF_STEPS, HLRF_LINE_SEARCH_CALLS = 1e-3, 30, 4, 3
@@ -115,9 +120,13 @@ def run_form(study_path: Path, out: Path, study: Study, text: str, *, target_cov
     resume). ``form.json``: ``beta``, ``pf_form``, ``design_point`` (``z`` and the
     coefficient ``values`` there, by name), ``alpha`` (importance factors by name),
     ``iterations``, ``derivative_evaluations`` (points evaluated with derivatives),
-    ``derivative_flights`` (engine batch slots, padding included), ``stopped`` (the HL-RF
+    ``derivative_flights`` (engine batch slots, padding included; of them
+    ``derivative_flights_flown`` by this process, the others read back), ``stopped`` (the HL-RF
     stop reason), ``history``; ``importance_sampling``: ``probability``, ``cov``,
-    ``interval`` (95 %), ``samples``, ``failures``, ``converged``."""
+    ``interval`` (95 %), ``samples``, ``failures``, ``converged``,
+    ``failing_weight_ess`` ((Σw)²/Σw² over the failing samples: how many of them carry
+    the estimate) and ``largest_weight_share`` (the largest failing weight over their
+    sum)."""
     space = Space.of(study)
     target_cov, n, budget, seed = check_arguments(study, target_cov, per_level, p0,
                                                   budget, seed)
@@ -125,33 +134,46 @@ def run_form(study_path: Path, out: Path, study: Study, text: str, *, target_cov
                           noise_draw=0)
     ident = identity(study, seed, n, budget, target_cov, column)
     # refused (another run's folder) or done before the costly design point
-    if output.complete(output.found_manifest(out, ident, FLAGS, "FORM run")):
+    found = output.found_manifest(out, ident, FLAGS, "FORM run")
+    if output.complete(found):
         return out
+    # stored derivative flights are read back (resuming); until the lock is held the
+    # ones flown are only held (a new folder: nothing to read)
+    diff.attach(out / DERIVATIVE_CHUNKS, write=False)
 
     t0 = time.perf_counter()
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(unit="sim", file=sys.stderr, desc=f"{study.study.name} FORM design point")
-    first = []
+    first: list = []  # HL-RF's first call (the start), flown before opening
 
     def g(z):
-        d = diff(space.from_normal(z), space.normal_derivative(z))
-        if not first:  # the start: refused if nothing moves the limit state there
-            first.append(d)
-            check_moves(d, 0, "--method form", "the nominal point (z = 0)")
+        if first and np.array_equal(first[0][0], z):
+            d = first.pop()[1]
+        else:
+            first.clear()
+            d = diff(space.from_normal(z), space.normal_derivative(z))
         if bar is not None:
             bar.update(len(z))
         return d.g, d.gradient
 
-    res = form.hlrf(g, space.d, tol=HLRF_TOL, max_iter=HLRF_MAX_ITER, steps=HLRF_STEPS,
-                    line_search_calls=HLRF_LINE_SEARCH_CALLS)
-    if bar is not None:
-        bar.close()
-    t_form = time.perf_counter() - t0
+    # the start (HL-RF's first call), refused before anything is written if nothing
+    # moves the limit state there
+    z0 = np.zeros((1, space.d))
+    d0 = diff(space.from_normal(z0), space.normal_derivative(z0))
+    check_moves(d0, 0, "--method form", "the nominal point (z = 0)")
+    first.append((z0, d0))
     with output.open_folder(out, ident, text, FLAGS, what="FORM run") as old:
         if output.complete(old):
             return out
+        remove_stale_temporaries(out / DERIVATIVE_CHUNKS)  # of a writer killed mid-file
+        diff.attach(out / DERIVATIVE_CHUNKS)
+        res = form.hlrf(g, space.d, tol=HLRF_TOL, max_iter=HLRF_MAX_ITER, steps=HLRF_STEPS,
+                        line_search_calls=HLRF_LINE_SEARCH_CALLS)
+        if bar is not None:
+            bar.close()
+        t_form = time.perf_counter() - t0
         return _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
                        n, budget, seed, t_form, progress)
 
@@ -185,6 +207,11 @@ def _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
         raise RuntimeError("importance sampling: rows and evaluations disagree")  # a bug
     rows["weight"] = isr.weights
     failing = ~(rows[column].to_numpy(float) >= 0)
+    wf = isr.weights[failing]
+    # how many failing samples carry the estimate (Kish): a few large weights mean the
+    # design point is not where most of the failure probability lies
+    ess = float(wf.sum() ** 2 / np.sum(wf ** 2)) if wf.size else 0.0
+    share = float(wf.max() / wf.sum()) if wf.size else 0.0
     z_star = res.design_point
     values = table_of_points(study, space.from_normal(z_star[None]), np.zeros(1, int))
     nominal = table_of_points(study, space.from_normal(np.zeros((1, space.d))),
@@ -200,7 +227,8 @@ def _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
         "alpha": named(res.alpha),
         "iterations": res.iterations, "converged": res.converged, "stopped": res.stopped,
         "derivative_evaluations": res.evaluations, "derivative_calls": res.calls,
-        "derivative_flights": diff.flown, "derivative_batch": diff.batch,
+        "derivative_flights": diff.batches * diff.batch,
+        "derivative_flights_flown": diff.flown, "derivative_batch": diff.batch,
         "history": [{"iteration": k, "z": named(z), "g": gk, "gradient_norm": gn,
                      "step": (res.steps[k - 1] if k else None)}
                     for k, (z, gk, gn) in enumerate(res.history)],
@@ -210,7 +238,8 @@ def _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
             "confidence": 0.95, "samples": isr.samples, "failures": isr.failures,
             "converged": isr.converged, "target_cov": target_cov, "batch": n,
             "budget": budget, "seed": seed, "seconds": time.perf_counter() - t0,
-            "simulated": ev.flown},
+            "simulated": ev.flown, "failing_weight_ess": ess,
+            "largest_weight_share": share},
     }
     write_json(out / FORM_FILE, result)
     manifest = {
