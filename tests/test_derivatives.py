@@ -128,6 +128,52 @@ def test_closed_loop_margin_derivatives_are_finite_and_match_central_differences
     names, vals, out, J = jac
     assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 4
     assert not np.isnan(J).any()
+    rel, same = _against_differences(st, setup, batch, names, vals, J, 1e-2)
+    assert len(rel) >= 10
+    assert np.mean(same) >= 0.9, np.mean(same)
+    assert np.median(rel) <= 0.3, np.median(rel)
+
+
+def _aero_short():
+    """aero_uniform (the paper's case 4, its ten coefficients uniform over the paper's
+    ranges, ``tracking``) shortened to 2 s with the settling time at 1 s."""
+    text = open("studies/mc/aero_uniform.toml").read()
+    assert "duration_s = 20.0" in text and "settle_s = 5.0" in text
+    return S.loads(text.replace("duration_s = 20.0", "duration_s = 2.0")
+                   .replace("settle_s = 5.0", "settle_s = 1.0"))
+
+
+@pytest.mark.xdist_group("derivatives-aero")  # its own program: beside the module's
+@pytest.mark.timeout(1200)
+def test_aero_uniform_shortened_derivatives_match_central_differences():
+    """aero_uniform's case 4 shortened (2 draws × 10 coefficients × 10 requirements, 2 s):
+    no NaN, and against central differences at h = 1 % of each range on the entries
+    large enough to measure: the signs agree on ≥ 90 % and the median relative
+    difference is ≤ 0.1. Measured (the step sweep, docs/derivatives.md): median 0.023 at
+    h = 1 %, 0.024 at 0.3 %, 0.034 at 0.1 %, 0.087 at 0.01 % (the differences grow as the
+    step shrinks: the map's jumps), signs 97-100 %; the issue's 1e-3 is not reached on
+    this map (docs/derivatives.md says why)."""
+    st = _aero_short()
+    setup = settings.engine_setup(st)
+    table = D.sample(st, range(2))
+    batch = D.engine_draws(st, table, seed=st.campaign.seed)
+    names = G.check_differentiable(st)
+    assert len(names) == 10
+    vals = table[list(names)].to_numpy(float)
+    out, J = G.jacobian(st, setup, batch, vals, names)
+    assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 2
+    reqs = requirements(st)
+    assert J.shape == (2, len(reqs), 10) and not np.isnan(J).any()
+    rel, same = _against_differences(st, setup, batch, names, vals, J, 1e-2)
+    assert len(rel) >= 20
+    assert np.mean(same) >= 0.9, np.mean(same)
+    assert np.median(rel) <= 0.1, np.median(rel)
+
+
+def _against_differences(st, setup, batch, names, vals, J, frac):
+    """Relative differences and sign agreements of ``J`` against central differences of
+    the engine at h = ``frac`` × each range width, on the entries with
+    |∂m/∂p|·width ≥ 1e-3."""
     reqs = requirements(st)
     src = tuple(G._metric_source(r.column) for r in reqs)
     bounds = np.array([r.bound for r in reqs])
@@ -137,7 +183,7 @@ def test_closed_loop_margin_derivatives_are_finite_and_match_central_differences
     for j, n in enumerate(names):
         d = getattr(st.dispersions, n)
         w = d.hi - d.lo
-        h = 1e-2 * w
+        h = frac * w
         vp, vm = vals.copy(), vals.copy()
         vp[:, j] += h
         vm[:, j] -= h
@@ -145,9 +191,7 @@ def test_closed_loop_margin_derivatives_are_finite_and_match_central_differences
         big = np.abs(J[:, :, j]) * w >= 1e-3
         rel += (np.abs(fd - J[:, :, j])[big] / np.abs(J[:, :, j])[big]).tolist()
         same += (np.sign(fd) == np.sign(J[:, :, j]))[big].tolist()
-    assert len(rel) >= 10
-    assert np.mean(same) >= 0.9, np.mean(same)
-    assert np.median(rel) <= 0.3, np.median(rel)
+    return np.array(rel), np.array(same)
 
 
 @settings_h(max_examples=4, deadline=None, derandomize=True,
