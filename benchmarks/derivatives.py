@@ -3,7 +3,7 @@ same process (issue 21's targets: a tangent batch of all dispersed coefficients 
 primal run, its compile ≤ 2× the primal compile), and their NaN count.
 
     python benchmarks/derivatives.py --json OUT.json [--study studies/mc/aero_uniform.toml]
-        [--draws 64] [--duration S] [--repeat 2]
+        [--draws 64] [--duration S] [--repeat 2] [--rule shipped|zero|rhs]
 
 For the study's first ``--draws`` draws (one batch): the primal program
 (``engine.run_jit``, what a campaign runs) and the derivative program
@@ -13,6 +13,14 @@ run) and run again ``--repeat`` times (the best run kept). ``--duration`` shorte
 flights (the study's ``sim.duration_s``), for a quick look. Reported: seconds of each,
 the ratios, NaN entries of the (draws, requirements, coefficients) array and how many
 draws are ok.
+
+``--rule`` swaps the LMI step's implicit tangent rule (hmc_jax.lmi._jax_implicit)
+before anything is compiled, to see where the derivative's cost goes (each variant is
+its own process, with its own primal baseline): ``zero`` returns a zero tangent (the
+plant, identifier, compensation and metrics still differentiated; the LMI data's
+tangent then unused), ``rhs`` forms the right-hand side's tangent (the LMI data and
+the Newton system's right side differentiated) but no Schur complement or solve. The
+derivatives of these variants are wrong on purpose; only their cost is of use.
 """
 from __future__ import annotations
 
@@ -35,6 +43,7 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", type=int, default=64)
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--rule", choices=("shipped", "zero", "rhs"), default="shipped")
     a = ap.parse_args(argv)
 
     import jax
@@ -44,6 +53,8 @@ def main(argv=None) -> int:
     from hmc_jax.campaign import draws as D, gradients as G
     from hmc_jax.loops import engine, settings
 
+    if a.rule != "shipped":
+        _swap_rule(a.rule)
     st = S.load(a.study)
     if a.duration is not None:
         st = dataclasses.replace(st, sim=dataclasses.replace(st.sim, duration_s=a.duration))
@@ -66,7 +77,7 @@ def main(argv=None) -> int:
     d_first, (out, J) = timed(deriv)
     d_run = min(timed(deriv)[0] for _ in range(a.repeat))
     ok = int(np.sum(np.asarray(out.status) == engine.DRAW_OK))
-    res = {"study": a.study, "draws": a.draws, "duration_s": st.sim.duration_s,
+    res = {"study": a.study, "rule": a.rule, "draws": a.draws, "duration_s": st.sim.duration_s,
            "resolve": st.lmi.resolve, "coefficients": list(names),
            "requirements": int(J.shape[1]),
            "primal": {"first_call_s": p_first, "run_s": p_run,
@@ -81,6 +92,29 @@ def main(argv=None) -> int:
     Path(a.json).write_text(json.dumps(res, indent=1))
     print(json.dumps(res, indent=1))
     return 0
+
+
+def _swap_rule(rule: str) -> None:
+    """Replace the implicit rule's JVP (module docstring, ``--rule``)."""
+    import jax
+    import jax.numpy as jnp
+    from hmc_jax.lmi import _jax_implicit as I
+
+    def zero(st, margin, a_index, unroll, rel, primals, tangents):
+        return primals[1], jnp.zeros_like(primals[1])
+
+    def rhs(st, margin, a_index, unroll, rel, primals, tangents):
+        data, v, S_, Z_ = primals
+        v, S_, Z_ = jax.lax.stop_gradient((v, S_, Z_))
+        Sinv = [f[1] for f in I.ipm._inv_factors(S_, unroll)[0]]  # as the shipped rule
+
+        def rhs_of(d):
+            g, _ = I.affine_blocks(st, d, margin)
+            return I._rhs(g, v, S_, Z_, Sinv, 1.0, a_index)
+
+        return v, jax.jvp(rhs_of, (data,), (tangents[0],))[1]
+
+    I.implicit_point.defjvp({"zero": zero, "rhs": rhs}[rule])
 
 
 if __name__ == "__main__":
