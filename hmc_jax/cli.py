@@ -253,7 +253,8 @@ def _cmd_rare(args) -> int:
                out, args.quiet)
     out = run_rare(args.study, out, target_cov=args.target_cov, per_level=args.per_level,
                    p0=args.p0, budget=args.budget, seed=args.seed, progress=not args.quiet,
-                   study=study, text=text, method=args.method, requirement=args.requirement)
+                   study=study, text=text, method=args.method, requirement=args.requirement,
+                   defensive=args.defensive)
     r = _json.loads((out / "manifest.json").read_text())["rare"]
     p, ci = r["probability"], r["interval"]
     fmt = lambda v: "n/a" if v is None else f"{v:.3g}"  # noqa: E731
@@ -263,7 +264,9 @@ def _cmd_rare(args) -> int:
                             f"stopped ({r['hlrf_stopped']}) after")
                + f" {r['iterations']} iterations, "
                f"{r['derivative_evaluations']} flights with derivatives); importance "
-               f"sampling at the design point: ")
+               f"sampling at the design point"
+               + (f" (defensive mixture λ = {r['defensive']:g})" if r.get("defensive") else "")
+               + ": ")
         src = f"from {r['evaluations']} simulations, {r['failing']} failing"
     else:
         how, src = "", (f"from {len(r['runs'])} subset simulation run(s), "
@@ -396,6 +399,10 @@ def main(argv=None) -> int:
                     "level (default 0.1; not with --method form)")
     ra.add_argument("--budget", type=int, default=None, help="most simulations (default "
                     "100000; with --method form, of importance sampling)")
+    ra.add_argument("--defensive", type=float, default=None, help="with --method form: "
+                    "the share of the importance sampling draws taken from the nominal "
+                    "density (a defensive mixture, weights at most 1/share: still unbiased "
+                    "when the design point misses another failure region; default 0)")
     ra.add_argument("--seed", type=int, default=None, help="default: the study's campaign seed")
     ra.add_argument("--out", default=None, help="folder (default runs/<study name>-rare, "
                     "-rare-form with --method form, then -<requirement> with --requirement)")

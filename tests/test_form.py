@@ -335,6 +335,73 @@ def test_importance_sampling_nan_is_not_a_failure_and_runs_are_reproducible():
     assert a.probability == b.probability and not np.array_equal(a.z[:5], c.z[:5])
 
 
+def two_sided(z):
+    """g = 2.5 − |z_0| (d = 2): two failure regions, z_0 > 2.5 and z_0 < −2.5, each with
+    its own design point (±2.5, 0); exact p_f = 2Φ(−2.5) = 0.012419."""
+    return 2.5 - np.abs(z[:, 0])
+
+
+def test_defensive_mixture_finds_the_failure_region_the_design_point_misses():
+    """Two failure regions (``two_sided``): importance sampling at one design point
+    reaches only its own half, a 50 % error with a CoV that looks fine (Hesterberg
+    1995's motivation); the defensive mixture 0.2 N(0, I) + 0.8 N(z*, I) is unbiased:
+    within 3 of its own CoV of 2Φ(−2.5), its weights at most 1/0.2, its nominal share
+    0.2 ± 4σ. OpenTURNS' ImportanceSamplingExperiment on the same ot.Mixture (a second
+    implementation of the estimator) agrees within 3 combined CoV. Both take a fixed
+    20,000 draws: stopped by their CoV, they stop after a thousand, before the nominal
+    component has met the other region (about 1.2 draws of 1000 do), with a CoV that
+    looks fine (measured: OpenTURNS' 0.0060, CoV 0.064, from 1000)."""
+    ot = pytest.importorskip("openturns")
+    exact = 2 * stats.norm.cdf(-2.5)
+    plain = importance_sampling(two_sided, [2.5, 0.0], n_per_batch=500, target_cov=0.05,
+                                seed=1)
+    assert plain.converged and plain.nominal.sum() == 0 and plain.defensive == 0.0
+    assert abs(plain.probability - exact / 2) < 3 * plain.cov * plain.probability
+    assert plain.interval[1] < exact  # wrong, and sure of it
+    lam = 0.2
+    mix = importance_sampling(two_sided, [2.5, 0.0], n_per_batch=1000, target_cov=1e-3,
+                              max_samples=20_000, seed=2, defensive=lam)
+    assert mix.samples == 20_000 and mix.defensive == lam and mix.cov < 0.15
+    assert abs(mix.probability - exact) < 3 * mix.cov * mix.probability
+    assert mix.weights.max() <= 1 / lam * (1 + 1e-12) and np.all(mix.weights > 0)
+    share = mix.nominal.mean()
+    assert abs(share - lam) < 4 * math.sqrt(lam * (1 - lam) / mix.samples)
+    # the weight is φ(z)/q(z) of the mixture, computed here directly
+    phi = lambda z: np.exp(-0.5 * np.sum(z ** 2, axis=1)) / (2 * np.pi)  # noqa: E731
+    q = lam * phi(mix.z) + (1 - lam) * phi(mix.z - np.array([2.5, 0.0]))
+    np.testing.assert_allclose(mix.weights, phi(mix.z) / q, rtol=1e-12)
+
+    ot.RandomGenerator.SetSeed(3)
+    model = ot.SymbolicFunction(["z0", "z1"], ["2.5 - abs(z0)"])
+    std = ot.Normal(2)
+    event = ot.ThresholdEvent(ot.CompositeRandomVector(model, ot.RandomVector(std)),
+                              ot.Less(), 0.0)
+    mixture = ot.Mixture([ot.Normal(2), ot.Normal(ot.Point([2.5, 0.0]), ot.Point([1.0, 1.0]),
+                                                  ot.CorrelationMatrix(2))], [lam, 1 - lam])
+    algo = ot.ProbabilitySimulationAlgorithm(event, ot.ImportanceSamplingExperiment(mixture))
+    algo.setBlockSize(1000)
+    algo.setMaximumOuterSampling(20)
+    algo.setMaximumCoefficientOfVariation(0.0)  # all 20 blocks
+    algo.run()
+    r = algo.getResult()
+    p_ot, cov_ot = r.getProbabilityEstimate(), r.getCoefficientOfVariation()
+    assert abs(p_ot - exact) < 3 * cov_ot * p_ot
+    assert abs(mix.probability - p_ot) < 3 * math.hypot(mix.cov * mix.probability,
+                                                        cov_ot * p_ot)
+
+
+def test_defensive_zero_is_the_plain_density_draw_for_draw():
+    g = lambda z: 3.0 - z[:, 0]  # noqa: E731
+    a = importance_sampling(g, [3.0, 0.0], target_cov=0.2, seed=4)
+    b = importance_sampling(g, [3.0, 0.0], target_cov=0.2, seed=4, defensive=0.0)
+    np.testing.assert_array_equal(a.z, b.z)
+    np.testing.assert_array_equal(a.weights, b.weights)
+    # far out on the design point's side the mixture's weight underflows to 0, no nan
+    far = importance_sampling(lambda z: -np.ones(len(z)), [40.0], n_per_batch=200,
+                              max_samples=200, seed=0, defensive=0.5)
+    assert np.all(np.isfinite(far.weights)) and far.weights.min() == 0.0
+
+
 def test_importance_sampling_without_a_failure_does_not_converge():
     r = importance_sampling(lambda z: np.ones(len(z)), [1.0, 0.0], n_per_batch=50,
                             max_samples=120)
@@ -373,6 +440,9 @@ def test_hlrf_refuses_a_g_of_the_wrong_shape():
     (dict(max_samples=50), "max_samples"),
     (dict(target_cov=0.0), "target_cov"),
     (dict(seed=-1), "seed"),
+    (dict(defensive=1.0), "defensive"),
+    (dict(defensive=-0.1), "defensive"),
+    (dict(defensive=float("nan")), "defensive"),
 ])
 def test_importance_sampling_refuses_bad_input(kwargs, field):
     args = dict(design_point=[3.0])

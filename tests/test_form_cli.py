@@ -245,6 +245,36 @@ def test_form_of_one_requirement(tmp_path):
     assert default_out(load(TINY_RARE), "form", "input_de").name == "rare_tiny-rare-form-input_de"
 
 
+def test_form_with_a_defensive_mixture(tmp_path):
+    """``--defensive 0.3``: about 30 % of the importance samples come from the nominal
+    density (``from_nominal``), every weight is φ(z)/q(z) ≤ 1/0.3 with
+    q = 0.3 φ(z) + 0.7 φ(z − z*) (computed here from the rows' z and form.json's z*), the
+    estimate is their weighted failure rate, and the identity, form.json and the report
+    name the mixture."""
+    out = tmp_path / "mix"
+    assert main(["rare", str(TINY_RARE), *FORM_ARGS, "--defensive", "0.3", "--out",
+                 str(out)]) == 0
+    res = json.loads((out / "form.json").read_text())
+    man = json.loads((out / "manifest.json").read_text())
+    s = res["importance_sampling"]
+    assert man["identity"]["defensive"] == s["defensive"] == man["rare"]["defensive"] == 0.3
+    rows = pd.read_parquet(out / "draws.parquet")
+    assert int(rows["from_nominal"].sum()) == s["from_nominal"] > 0
+    names = man["rare"]["space"]
+    z = rows[[f"z_{n}" for n in names]].to_numpy(float)
+    zs = np.array([res["design_point"]["z"][n] for n in names])
+    phi = lambda x: np.exp(-0.5 * np.sum(x ** 2, axis=1))  # noqa: E731 (same constant)
+    np.testing.assert_allclose(rows["weight"], phi(z) / (0.3 * phi(z) + 0.7 * phi(z - zs)),
+                               rtol=1e-10)
+    assert rows["weight"].max() <= 1 / 0.3 + 1e-12
+    fail = rows["margin"] < 0
+    assert np.mean(np.where(fail, rows["weight"], 0.0)) == pytest.approx(s["probability"],
+                                                                         rel=1e-12)
+    assert 1e-3 < s["probability"] < 1e-1
+    md = write_report(out, tmp_path / "report")["md"].read_text()
+    assert "defensive mixture: 30% of the draws from the nominal density" in md
+
+
 def test_subset_simulation_of_one_requirement(tmp_path):
     """``rare --requirement input_de`` (subset simulation, 50 chains: the importance
     sampling's batch size, no new program): the limit state is that margin, named in
@@ -282,6 +312,9 @@ BAD = [
     (["--method", "form", "--target-cov", "0"], "--target-cov"),
     (["--method", "form", "--requirement", "nope"], "--requirement"),
     (["--requirement", "nope"], "--requirement"),
+    (["--method", "form", "--defensive", "1"], "--defensive"),
+    (["--method", "form", "--defensive", "-0.5"], "--defensive"),
+    (["--defensive", "0.2"], "--defensive"),  # subset simulation has no mixture
 ]
 
 

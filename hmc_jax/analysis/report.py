@@ -630,7 +630,10 @@ def _form_part(folder, df, manifest, figs):
             + ("" if res["converged"] else
                "; not converged: β and p_f(FORM) are those of its last iterate, which the "
                "importance sampling estimate does not depend on")
-            + f"). Importance sampling at the design point: failure probability "
+            + f"). Importance sampling at the design point"
+            + (f" (defensive mixture: {s['defensive']:.0%} of the draws from the nominal "
+               f"density, {s['from_nominal']} of them)" if s.get("defensive") else "")
+            + ": failure probability "
             f"{fmt(s['probability'])}, coefficient of variation {fmt(s['cov'])}, 95 % "
             f"interval [{fmt(ci[0])}, {fmt(ci[1])}], from {s['samples']} simulations, "
             f"{s['failures']} failing"
@@ -645,7 +648,8 @@ def _form_part(folder, df, manifest, figs):
     col = res["limit_state"]
     fails = df.loc[~(df[col].to_numpy(float) >= 0)].sort_values(col).head(20)
     show = [c for c in dict.fromkeys(["draw", "batch", col, "margin", "margin_requirement",
-                                      "status", "weight"] + list(manifest["rare"]["space"]))
+                                      "status", "weight", "from_nominal"]
+                                     + list(manifest["rare"]["space"]))
             if c in fails.columns]
     return lead, robust_report.form_tables(res) + [
         ("Failing importance samples (lowest first, at most 20)", fails[show])]
@@ -662,7 +666,10 @@ def _weight_note(s: dict) -> str:
     if ess < 10 or share > 0.3:
         note += (": a few samples carry the estimate, a sign that the design point is not "
                  "where most of the failure probability lies (another failure region, or "
-                 "a local design point); compare with subset simulation or Monte Carlo")
+                 "a local design point); compare with subset simulation or Monte Carlo"
+                 + ("" if s.get("defensive") else
+                    ", or rerun with --defensive 0.3 (a share of the draws from the "
+                    "nominal density, which bounds every weight)"))
     return note
 
 

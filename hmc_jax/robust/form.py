@@ -15,7 +15,11 @@ References:
   R. E. Melchers, "Importance sampling in structural systems", Structural Safety 6
     (1989) 3-10, and S. Engelund and R. Rackwitz, "A benchmark study on importance
     sampling techniques in structural reliability", Structural Safety 12 (1993)
-    255-276 (sampling around the design point).
+    255-276 (sampling around the design point);
+  T. Hesterberg, "Weighted average importance sampling and defensive mixture
+    distributions", Technometrics 37 (1995) 185-194, and A. Owen and Y. Zhou, "Safe
+    and effective importance sampling", J. Amer. Statist. Assoc. 95 (2000) 135-143
+    (the defensive mixture).
 
 Failure is F = {z : g(z) < 0}, z ~ N(0, I_d), as in :mod:`hmc_jax.robust.subset`.
 
@@ -93,7 +97,23 @@ Then E[1{g(z) < 0} w(z)] = P(g < 0) under N(0, I) for any g: the estimate
 
 (s²: the sample variance of 1{g < 0}·w) is unbiased whatever the curvature of the
 surface, unlike Φ(−β). For a linear g half the draws fail and w is small on them, so δ
-is small for few draws. Draws come in batches of ``n_per_batch`` until δ ≤
+is small for few draws.
+
+A design point is local: where the failure set has several regions (or HL-RF stopped
+short), N(z*, I) may almost never reach the others, and p̂ is then unbiased in theory
+but, for any n one can afford, far too low with a CoV that looks fine. The defensive
+mixture (Hesterberg) draws from
+
+    q(z) = λ φ_d(z) + (1 − λ) φ_d(z − z*),    0 ≤ λ < 1 (``defensive``),
+
+each draw from the nominal density with probability λ, and weights it by
+
+    w(z) = φ_d(z) / q(z) = 1 / (λ + (1 − λ) exp(z·z* − ½‖z*‖²)) ≤ 1/λ,
+
+so the estimate stays unbiased and its variance is at most (p − λp²)/(λn): never worse
+than crude Monte Carlo with λn draws, whatever the failure set, at the price of about
+1/(1 − λ) more draws where z* was right. λ = 0 is the plain density above, draw for
+draw. Draws come in batches of ``n_per_batch`` until δ ≤
 ``target_cov`` with at least one failure, or ``max_samples``. The 95 % interval is
 lognormal, p̂·exp(±1.96 √ln(1 + δ²)) (``subset.lognormal_interval``): it stays positive
 and has a longer upper side, as the distribution of an importance-sampling mean has
@@ -165,7 +185,9 @@ class ISResult:
     converged:   δ ≤ target_cov with at least one failure
     z:           (n, d) the draws, in evaluation order
     g:           (n,) g there, as returned
-    weights:     (n,) w = φ(z)/φ(z − z*)
+    weights:     (n,) w = φ(z)/q(z) (module docstring; φ(z)/φ(z − z*) for λ = 0)
+    nominal:     (n,) bool, drawn from the nominal component φ (all False for λ = 0)
+    defensive:   λ
     """
 
     probability: float
@@ -177,6 +199,8 @@ class ISResult:
     z: np.ndarray
     g: np.ndarray
     weights: np.ndarray
+    nominal: np.ndarray
+    defensive: float
 
 
 def hlrf(g: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], d: int, *,
@@ -282,9 +306,10 @@ def hlrf(g: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], d: int, *,
 
 def importance_sampling(g_values: Callable[[np.ndarray], np.ndarray], design_point, *,
                         n_per_batch: int = 100, target_cov: float = 0.3,
-                        max_samples: int = 100_000, seed: int = 0) -> ISResult:
-    """Estimate P(g(z) < 0), z ~ N(0, I), by sampling N(design_point, I) (module
-    docstring).
+                        max_samples: int = 100_000, seed: int = 0,
+                        defensive: float = 0.0) -> ISResult:
+    """Estimate P(g(z) < 0), z ~ N(0, I), by sampling N(design_point, I), or the
+    defensive mixture λ N(0, I) + (1 − λ) N(design_point, I) (module docstring).
 
     g_values:     ``g_values(Z) -> values``, Z of shape (m, d), values (m,)
     design_point: (d,) finite, the centre of the sampling density (``FormResult.
@@ -293,6 +318,8 @@ def importance_sampling(g_values: Callable[[np.ndarray], np.ndarray], design_poi
     target_cov:   stop once δ ≤ target_cov (with a failure), > 0
     max_samples:  at most this many draws, >= n_per_batch (the last batch is cut to fit)
     seed:         non-negative int; the same seed gives the same draws bit for bit
+    defensive:    λ in [0, 1), the nominal density's share of the sampling density
+                  (0: none, the draws and weights of the plain density exactly)
     """
     centre = np.array(design_point, dtype=float)
     if centre.ndim != 1 or centre.size < 1 or not np.all(np.isfinite(centre)):
@@ -305,22 +332,39 @@ def importance_sampling(g_values: Callable[[np.ndarray], np.ndarray], design_poi
         raise ValueError(f"target_cov = {target_cov!r}: must be a finite number > 0")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed = {seed!r}: must be a non-negative integer")
+    if not (_number(defensive) and 0.0 <= defensive < 1.0):
+        raise ValueError(f"defensive = {defensive!r}: must be a number in [0, 1), the "
+                         "nominal density's share of the sampling mixture")
+    lam = float(defensive)
 
     rng = np.random.Generator(np.random.PCG64(seed))
     d = centre.size
     half = 0.5 * centre @ centre
-    zs, gs, ws = [], [], []
+    zs, gs, ws, nom = [], [], [], []
     n, p, cov = 0, 0.0, math.inf
     while n < max_samples:
         m = min(n_per_batch, max_samples - n)
-        z = centre + rng.standard_normal((m, d))
+        if lam > 0.0:  # the component first, then the draw (λ = 0 draws no uniforms)
+            from_nominal = rng.random(m) < lam
+            z = np.where(from_nominal[:, None], 0.0, centre) + rng.standard_normal((m, d))
+        else:
+            from_nominal = np.zeros(m, bool)
+            z = centre + rng.standard_normal((m, d))
         raw = np.asarray(g_values(z.copy()), dtype=float)
         if raw.shape != (m,):
             raise ValueError(f"g_values returned shape {raw.shape} for {m} points: must be "
                              f"({m},), one value per point")
         zs.append(z)
         gs.append(raw)
-        ws.append(np.exp(-z @ centre + half))
+        if lam > 0.0:
+            # 1/(λ + (1−λ)e^t), t = z·z* − ½‖z*‖², written e^−t/(λe^−t + 1 − λ) for
+            # t > 0: no exponential of either branch overflows (both are evaluated)
+            t = z @ centre - half
+            e = np.exp(-np.abs(t))  # e^−t for t > 0, e^t for t ≤ 0
+            ws.append(np.where(t > 0, e / (lam * e + (1 - lam)), 1.0 / (lam + (1 - lam) * e)))
+        else:
+            ws.append(np.exp(-z @ centre + half))
+        nom.append(from_nominal)
         n += m
         h = np.where(np.concatenate(gs) < 0.0, np.concatenate(ws), 0.0)  # nan < 0: False
         p = float(h.mean())
@@ -330,7 +374,8 @@ def importance_sampling(g_values: Callable[[np.ndarray], np.ndarray], design_poi
     g_all = np.concatenate(gs)
     return ISResult(probability=p, cov=cov, interval=lognormal_interval(p, cov), samples=n,
                     failures=int(np.sum(g_all < 0.0)), converged=p > 0 and cov <= target_cov,
-                    z=np.concatenate(zs), g=g_all, weights=np.concatenate(ws))
+                    z=np.concatenate(zs), g=g_all, weights=np.concatenate(ws),
+                    nominal=np.concatenate(nom), defensive=lam)
 
 
 def _number(x) -> bool:

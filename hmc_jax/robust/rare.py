@@ -116,11 +116,12 @@ def run_rare(study_path, out=None, *, target_cov: float = 0.2, per_level: int | 
              p0: float | None = None, budget: int | None = None, seed: int | None = None,
              max_levels: int = 20, progress: bool = True, study: Study | None = None,
              text: str | None = None, method: str = "subset",
-             requirement: str | None = None) -> Path:
+             requirement: str | None = None, defensive: float | None = None) -> Path:
     """Estimate p_f and write (or resume) the folder (default :func:`default_out`);
     returns it. ``study``/``text``: the study already read, else read once. ``method``:
     one of :data:`METHODS`; ``requirement``: the limit state is that requirement's own
-    margin instead of the draw margin."""
+    margin instead of the draw margin; ``defensive``: FORM's importance sampling mixture
+    weight of the nominal density (:func:`hmc_jax.robust.form.importance_sampling`)."""
     study_path = Path(study_path)
     if study is None:
         text = read_text(study_path)
@@ -133,7 +134,11 @@ def run_rare(study_path, out=None, *, target_cov: float = 0.2, per_level: int | 
         from .rare_form import run_form
         return run_form(study_path, out, study, text, target_cov=target_cov,
                         per_level=per_level, p0=p0, budget=budget, seed=seed, column=column,
-                        progress=progress)
+                        progress=progress, defensive=defensive)
+    if defensive is not None:
+        raise CampaignError(f"--defensive = {defensive!r}: the mixture weight of FORM's "
+                            "importance sampling, not used by subset simulation; give it "
+                            "with --method form, or leave it out")
     target_cov, n, p0, budget, seed = check_arguments(study, target_cov, per_level, p0,
                                                       budget, seed)
     chains = int(round(n * p0))

@@ -34,7 +34,8 @@ draw margin m = min_r m_r (the limit state of subset simulation), or with
 The folder (:mod:`hmc_jax.robust.output`, kind ``rare``, identity with ``method =
 "form"``: a subset-simulation folder is not resumed as this, nor this as one):
 ``draws.parquet`` holds the importance sampling rows in evaluation order (parameters,
-``z_NAME``, metrics, margins, ``weight`` = φ(z)/φ(z − z*), ``batch``), so ``report``,
+``z_NAME``, metrics, margins, ``weight`` = φ(z)/q(z), ``batch``; with ``--defensive λ``
+also ``from_nominal``, the draws of the mixture's nominal component), so ``report``,
 ``replay`` and ``compare`` read it; ``form.json`` the design point and the estimate
 (:func:`run_form`). Resuming: the HL-RF derivative flights (``chunks-derivatives/``) and the
 importance sampling batches (``chunks/``) are stored as they finish and read back on a
@@ -75,12 +76,13 @@ HLRF_TOL, HLRF_MAX_ITER, HLRF_STEPS, HLRF_LINE_SEARCH_CALLS = 1e-3, 30, 4, 3
 FLAGS = {"seed": "--seed", "chunk": "--per-level (the importance sampling batch)",
          "budget": "--budget", "target_cov": "--target-cov", "method": "--method",
          "limit_state": "--requirement", "hlrf": "the hmc_jax version (HL-RF settings)",
+         "defensive": "--defensive",
          "study_sha256": "the study", "study_name": "the study"}
 
 
-def check_arguments(study, target_cov, per_level, p0, budget, seed):
-    """``(target_cov, batch, budget, seed)`` with defaults, or CampaignError naming the
-    flag."""
+def check_arguments(study, target_cov, per_level, p0, budget, seed, defensive=None):
+    """``(target_cov, batch, budget, seed, defensive)`` with defaults, or CampaignError
+    naming the flag."""
     if p0 is not None:
         raise CampaignError(f"--p0 = {p0!r}: not used by --method form (it is subset "
                             "simulation's level probability); leave it out")
@@ -99,13 +101,21 @@ def check_arguments(study, target_cov, per_level, p0, budget, seed):
                             f"importance sampling batch, --per-level = {n} simulations")
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 32:
         raise CampaignError(f"--seed = {seed!r}: must be an integer in [0, 2**32)")
-    return float(target_cov), n, budget, seed
+    lam = 0.0 if defensive is None else defensive
+    if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0.0 <= lam < 1.0 \
+            or math.isnan(lam):
+        raise CampaignError(f"--defensive = {defensive!r}: the nominal density's share of "
+                            "the importance sampling mixture: must be a number in [0, 1)")
+    return float(target_cov), n, budget, seed, float(lam)
 
 
-def identity(study, seed, n, budget, target_cov, column) -> dict:
+def identity(study, seed, n, budget, target_cov, column, defensive=0.0) -> dict:
     """The folder identity of a FORM run (``limit_state`` only for a requirement's own
-    margin, as subset simulation's)."""
+    margin, as subset simulation's; ``defensive`` only when > 0: older folders keep
+    theirs)."""
     extra = {} if column == "margin" else {"limit_state": column}
+    if defensive > 0:
+        extra["defensive"] = defensive
     return output.identity("rare", study, seed, n, method="form", budget=budget,
                            target_cov=target_cov, **extra,
                            hlrf={"tol": HLRF_TOL, "max_iter": HLRF_MAX_ITER,
@@ -115,7 +125,8 @@ def identity(study, seed, n, budget, target_cov, column) -> dict:
 
 
 def run_form(study_path: Path, out: Path, study: Study, text: str, *, target_cov: float,
-             per_level, p0, budget, seed, column: str, progress: bool) -> Path:
+             per_level, p0, budget, seed, column: str, progress: bool,
+             defensive: float | None = None) -> Path:
     """FORM, then importance sampling, into ``out`` (a new folder or this run's, to
     resume). ``form.json``: ``beta``, ``pf_form``, ``design_point`` (``z`` and the
     coefficient ``values`` there, by name), ``alpha`` (importance factors by name),
@@ -123,16 +134,17 @@ def run_form(study_path: Path, out: Path, study: Study, text: str, *, target_cov
     ``derivative_flights`` (engine batch slots, padding included; of them
     ``derivative_flights_flown`` by this process, the others read back), ``stopped`` (the HL-RF
     stop reason), ``history``; ``importance_sampling``: ``probability``, ``cov``,
-    ``interval`` (95 %), ``samples``, ``failures``, ``converged``,
+    ``interval`` (95 %), ``samples``, ``failures``, ``converged``, ``defensive`` (λ) and
+    ``from_nominal`` (the draws of the nominal component),
     ``failing_weight_ess`` ((Σw)²/Σw² over the failing samples: how many of them carry
     the estimate) and ``largest_weight_share`` (the largest failing weight over their
     sum)."""
     space = Space.of(study)
-    target_cov, n, budget, seed = check_arguments(study, target_cov, per_level, p0,
-                                                  budget, seed)
+    target_cov, n, budget, seed, lam = check_arguments(study, target_cov, per_level, p0,
+                                                       budget, seed, defensive)
     diff = Differentiator(study, seed, HLRF_STEPS, column, flag="--method form",
                           noise_draw=0)
-    ident = identity(study, seed, n, budget, target_cov, column)
+    ident = identity(study, seed, n, budget, target_cov, column, lam)
     # refused (another run's folder) or done before the costly design point
     found = output.found_manifest(out, ident, FLAGS, "FORM run")
     if output.complete(found):
@@ -175,11 +187,11 @@ def run_form(study_path: Path, out: Path, study: Study, text: str, *, target_cov
             bar.close()
         t_form = time.perf_counter() - t0
         return _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
-                       n, budget, seed, t_form, progress)
+                       n, budget, seed, t_form, progress, lam)
 
 
 def _sample(out, study, study_path, space, ident, res, diff, column, target_cov, n, budget,
-            seed, t_form, progress) -> Path:
+            seed, t_form, progress, lam) -> Path:
     bar = None
     if progress:
         from tqdm import tqdm
@@ -198,7 +210,8 @@ def _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
         return rows[column].to_numpy(float)
 
     isr = form.importance_sampling(g_values, res.design_point, n_per_batch=n,
-                                   target_cov=target_cov, max_samples=budget, seed=seed)
+                                   target_cov=target_cov, max_samples=budget, seed=seed,
+                                   defensive=lam)
     if bar is not None:
         bar.close()
     rows = pd.concat(frames, ignore_index=True)
@@ -206,6 +219,8 @@ def _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
     if not np.array_equal(zs, isr.z):
         raise RuntimeError("importance sampling: rows and evaluations disagree")  # a bug
     rows["weight"] = isr.weights
+    if lam > 0:
+        rows["from_nominal"] = isr.nominal
     failing = ~(rows[column].to_numpy(float) >= 0)
     wf = isr.weights[failing]
     # how many failing samples carry the estimate (Kish): a few large weights mean the
@@ -239,7 +254,8 @@ def _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
             "converged": isr.converged, "target_cov": target_cov, "batch": n,
             "budget": budget, "seed": seed, "seconds": time.perf_counter() - t0,
             "simulated": ev.flown, "failing_weight_ess": ess,
-            "largest_weight_share": share},
+            "largest_weight_share": share, "defensive": lam,
+            "from_nominal": int(isr.nominal.sum())},
     }
     write_json(out / FORM_FILE, result)
     manifest = {
@@ -250,6 +266,7 @@ def _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
                  "limit_state": column, "probability": isr.probability, "cov": isr.cov,
                  "interval": list(isr.interval), "confidence": 0.95,
                  "target_cov": target_cov, "reached_target": bool(isr.converged),
+                 "defensive": lam,
                  "beta": res.beta, "pf_form": res.pf, "hlrf_stopped": res.stopped,
                  "iterations": res.iterations,
                  "derivative_evaluations": res.evaluations,
