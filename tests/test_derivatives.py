@@ -76,29 +76,31 @@ def test_lmi_step_implicit_tangent_equals_the_central_points_derivative(tiny):
     central = lmi.TrackConfig(iterations=40, gap_target=1e-3, margin=cfg.track.margin,
                               x_floor=cfg.track.x_floor, tangent="iterations")
     one = central._replace(iterations=1, tangent="implicit")
+
+    # the channel's data are arguments, not closed over: one compile serves both channels
+    def prob(ch, x):
+        return engine._problem(cfg, ctl, ch[0], ch[1], x, ch[2], ch[3])
+
+    @jax.jit
+    def centre(ch, x):
+        p = prob(ch, x)
+        _, w = lmi.jax_solve(p, lmi.jax_warm_init(prob(ch, ch[4])), big)
+        r, nxt = lmi.track_step(p, lmi.track_from_warm(p, w, central), central)
+        return r.K[0], nxt
+
+    implicit = jax.jit(lambda ch, T, x: lmi.track_step(prob(ch, x), T, one)[0].K[0])
+    implicit_jvp = jax.jit(lambda ch, T, x, dx: jax.jvp(lambda y: implicit(ch, T, y),
+                                                        (x,), (dx,)))
+    centre_jvp = jax.jit(lambda ch, x, dx: jax.jvp(lambda y: centre(ch, y), (x,), (dx,)))
     for c in (0, 2):  # α and φ: their initial states are away from 0 (β starts at 0)
-        A, B, umax, ymax = pre.A[0, c], pre.B[0, c], pre.umax[0, c], pre.ymax[0, c]
         x0 = pre.x[0, c]
-
-        def prob(x):
-            return engine._problem(cfg, ctl, A, B, x, umax, ymax)
-
-        w0 = lmi.jax_warm_init(prob(x0))
-
-        def centre(x):
-            p = prob(x)
-            _, w = lmi.jax_solve(p, w0, big)
-            r, nxt = lmi.track_step(p, lmi.track_from_warm(p, w, central), central)
-            return r.K[0], nxt
-
-        centre = jax.jit(centre)
-        (K0, T0) = centre(x0)
-        implicit = jax.jit(lambda x: lmi.track_step(prob(x), T0, one)[0].K[0])
+        ch = (pre.A[0, c], pre.B[0, c], pre.umax[0, c], pre.ymax[0, c], x0)
+        (K0, T0) = centre(ch, x0)
         dx = jnp.array([0.3, -1.0, 0.7]) * jnp.max(jnp.abs(x0))
-        K1, dK = jax.jvp(implicit, (x0,), (dx,))
-        _, (dK_iter, _) = jax.jvp(centre, (x0,), (dx,))
+        K1, dK = implicit_jvp(ch, T0, x0, dx)
+        _, (dK_iter, _) = centre_jvp(ch, x0, dx)
         h = 1e-3
-        fd = (centre(x0 + h * dx)[0] - centre(x0 - h * dx)[0]) / (2 * h)
+        fd = (centre(ch, x0 + h * dx)[0] - centre(ch, x0 - h * dx)[0]) / (2 * h)
         scale = float(jnp.max(jnp.abs(dK_iter)))
         assert np.all(np.isfinite(np.asarray(dK))) and scale > 0
         assert float(jnp.max(jnp.abs(dK - dK_iter))) <= 1e-5 * scale
