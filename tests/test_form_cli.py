@@ -226,6 +226,17 @@ def test_a_folder_of_the_other_method_is_refused_naming_method(form_folder, tmp_
     assert sorted(p.name for p in sub.iterdir()) == ["manifest.json"]
 
 
+def test_a_folder_of_another_mixture_is_refused_naming_defensive(form_folder, capsys):
+    """The FORM folder (λ = 0) asked to resume with ``--defensive 0.3``: exit 2, one
+    line naming ``--defensive`` and both values, before any flight; nothing changed."""
+    before = {p.name: p.stat().st_mtime_ns for p in form_folder.iterdir()}
+    assert main(["rare", str(TINY_RARE), *FORM_ARGS, "--defensive", "0.3", "--out",
+                 str(form_folder)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--defensive: folder has None, this run 0.3" in err, err
+    assert {p.name: p.stat().st_mtime_ns for p in form_folder.iterdir()} == before
+
+
 def test_form_of_one_requirement(tmp_path):
     """``--requirement input_de`` (the elevator bound, rare_tiny's failure mode): the
     limit state is its own margin; the default folder name says so."""
