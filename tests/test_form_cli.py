@@ -284,6 +284,10 @@ def test_form_with_a_defensive_mixture(tmp_path):
     assert 1e-3 < s["probability"] < 1e-1
     md = write_report(out, tmp_path / "report")["md"].read_text()
     assert "defensive mixture: 30% of the draws from the nominal density" in md
+    nominal = fail & rows["from_nominal"]
+    share = rows.loc[nominal, "weight"].sum() / rows.loc[fail, "weight"].sum()
+    assert (f"{int(nominal.sum())} of the failing samples come from the nominal draws and "
+            f"carry {share:.0%} of the estimate") in md
 
 
 def test_subset_simulation_of_one_requirement(tmp_path):

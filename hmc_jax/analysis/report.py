@@ -632,7 +632,8 @@ def _form_part(folder, df, manifest, figs):
                "importance sampling estimate does not depend on")
             + f"). Importance sampling at the design point"
             + (f" (defensive mixture: {s['defensive']:.0%} of the draws from the nominal "
-               f"density, {s['from_nominal']} of them)" if s.get("defensive") else "")
+               f"density, {s['from_nominal']} of them{_nominal_share(df, res)})"
+               if s.get("defensive") else "")
             + ": failure probability "
             f"{fmt(s['probability'])}, coefficient of variation {fmt(s['cov'])}, 95 % "
             f"interval [{fmt(ci[0])}, {fmt(ci[1])}], from {s['samples']} simulations, "
@@ -653,6 +654,22 @@ def _form_part(folder, df, manifest, figs):
             if c in fails.columns]
     return lead, robust_report.form_tables(res) + [
         ("Failing importance samples (lowest first, at most 20)", fails[show])]
+
+
+def _nominal_share(df, res) -> str:
+    """How much of a defensive mixture's estimate its nominal draws carry: near 1, the
+    design point found little of the failure probability (the estimate is then Monte
+    Carlo on those draws)."""
+    col = res["limit_state"]
+    if "from_nominal" not in df.columns or "weight" not in df.columns:
+        return ""
+    fail = ~(df[col].to_numpy(float) >= 0)
+    w = np.where(fail, df["weight"].to_numpy(float), 0.0)
+    nominal = df["from_nominal"].to_numpy(bool)
+    if w.sum() <= 0:
+        return ""
+    return (f"; {int((fail & nominal).sum())} of the failing samples come from the nominal "
+            f"draws and carry {w[nominal].sum() / w.sum():.0%} of the estimate")
 
 
 def _weight_note(s: dict) -> str:
