@@ -661,7 +661,7 @@ def _nominal_share(df, res) -> str:
     design point found little of the failure probability (the estimate is then Monte
     Carlo on those draws)."""
     col = res["limit_state"]
-    if "from_nominal" not in df.columns or "weight" not in df.columns:
+    if "from_nominal" not in df.columns:  # λ = 0 (every FORM folder has its weights)
         return ""
     fail = ~(df[col].to_numpy(float) >= 0)
     w = np.where(fail, df["weight"].to_numpy(float), 0.0)

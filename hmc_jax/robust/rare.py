@@ -59,8 +59,13 @@ FLAGS = {"seed": "--seed", "chunk": "--per-level × --p0", "budget": "--budget",
          "study_sha256": "the study", "study_name": "the study"}
 
 
-def check_arguments(study, target_cov, per_level, p0, budget, seed):
-    """The arguments with defaults, or CampaignError naming the flag."""
+def check_arguments(study, target_cov, per_level, p0, budget, seed, defensive=None):
+    """The arguments with defaults, or CampaignError naming the flag (``defensive``:
+    FORM's, refused here)."""
+    if defensive is not None:
+        raise CampaignError(f"--defensive = {defensive!r}: the mixture weight of FORM's "
+                            "importance sampling, not used by subset simulation; give it "
+                            "with --method form, or leave it out")
     seed = study.campaign.seed if seed is None else seed
     n = DEFAULT_PER_LEVEL if per_level is None else per_level
     p0 = DEFAULT_P0 if p0 is None else p0
@@ -135,12 +140,8 @@ def run_rare(study_path, out=None, *, target_cov: float = 0.2, per_level: int | 
         return run_form(study_path, out, study, text, target_cov=target_cov,
                         per_level=per_level, p0=p0, budget=budget, seed=seed, column=column,
                         progress=progress, defensive=defensive)
-    if defensive is not None:
-        raise CampaignError(f"--defensive = {defensive!r}: the mixture weight of FORM's "
-                            "importance sampling, not used by subset simulation; give it "
-                            "with --method form, or leave it out")
     target_cov, n, p0, budget, seed = check_arguments(study, target_cov, per_level, p0,
-                                                      budget, seed)
+                                                      budget, seed, defensive)
     chains = int(round(n * p0))
     # limit_state only when it is not the draw margin: older folders keep their identity
     extra = {} if column == "margin" else {"limit_state": column}
