@@ -125,7 +125,9 @@ def test_a_task_that_kills_every_worker_is_lost_and_the_campaign_resumes(tiny_ca
     """The path "task lost after the retries → exit 1, resumable": a worker preload makes
     every chunk task SIGKILL its worker as it starts (before any compile, so the test
     costs a few worker restarts). The scheduler gives each task up after
-    ``allowed-failures`` dead workers (the executor sets 2); the command exits 1 naming
+    ``allowed-failures`` dead workers (the executor sets 2), or, when distributed's nanny
+    misses a restart and leaves no worker (measured: it happens under load), the
+    executor gives the waiting tasks up after ``NO_WORKER_S``; the command exits 1 naming
     the lost draws, writes no chunk and no draws table, marks the manifest incomplete
     and says the same command runs them; rerun in this process, the campaign ends with
     the reference rows."""
@@ -149,13 +151,40 @@ def test_a_task_that_kills_every_worker_is_lost_and_the_campaign_resumes(tiny_ca
     errors = [ln for ln in res.stderr.splitlines() if ln.startswith("hmc-jax: error: ")]
     assert len(errors) == 1, res.stderr
     assert "3 chunk(s) could not be run by the cluster (draws " in errors[0]
-    assert "KilledWorker" in errors[0] and "the same command runs them" in errors[0]
+    assert re.search(r"KilledWorker|NoWorker: the cluster had no worker for", errors[0])
+    assert "the same command runs them" in errors[0]
     assert list((out / "chunks").glob("draws-*.parquet")) == []
     assert not (out / "draws.parquet").exists()
     assert json.loads((out / "manifest.json").read_text())["status"] == "incomplete"
     assert main(cmd[3:]) == 0  # the same command, in this process and without the preload
     _same_rows(out, full)
     assert [r["first"] for r in _chunks_record(out)] == [0, 2, 4]
+
+
+def test_a_cluster_left_without_workers_reports_its_tasks_lost(monkeypatch):
+    """A cluster whose workers are all gone (and none restarted) does not hang the
+    campaign: after ``NO_WORKER_S`` each waiting task comes back as lost, in draw order,
+    naming the reason. An in-process cluster, scaled to no worker before the tasks are
+    sent, so that none of them can run."""
+    from distributed import Client, LocalCluster
+
+    from hmc_jax.campaign import executors
+    monkeypatch.setattr(executors, "NO_WORKER_S", 1.0)
+    monkeypatch.setattr(executors, "POLL_S", 0.2)
+    with LocalCluster(n_workers=1, processes=False, dashboard_address=None) as cl, \
+            Client(cl) as client, executors.DaskExecutor(client=client) as ex:
+        cl.scale(0)
+        t0 = time.monotonic()
+        while client.scheduler_info()["workers"] and time.monotonic() - t0 < 30:
+            time.sleep(0.05)
+        assert not client.scheduler_info()["workers"]
+        t0 = time.monotonic()
+        out = list(ex.map([{"ids": [2, 3]}, {"ids": [0, 1]}]))
+        waited = time.monotonic() - t0
+    assert [r["lost"].ids for r in out] == [[0, 1], [2, 3]]
+    assert all(isinstance(r["lost"].exc, executors.NoWorker) for r in out)
+    assert "the cluster had no worker for 1 s" in str(out[0]["lost"])
+    assert 1.0 <= waited < 30
 
 
 def _foreign_tracebacks_only(stderr: str) -> bool:

@@ -15,11 +15,15 @@ chunks, whoever computed them.
   hmc_jax stops the campaign with its address named. A worker that dies mid-task costs
   only its task, which the scheduler reruns elsewhere (``distributed.scheduler.
   allowed-failures`` times); a task that still fails is reported, not written, so the
-  same command runs it again.
+  same command runs it again. A cluster left with no worker at all (every worker dead
+  and none restarted: distributed 2026.11's nanny can miss a restart when its worker
+  dies while starting, measured) does not hang the campaign: after ``NO_WORKER_S``
+  without a worker its unfinished tasks are reported the same way.
 """
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -33,6 +37,14 @@ CONNECT_TIMEOUT_S = 20.0
 RETRIES = 2
 #: At most this long, before closing our LocalCluster, for its workers to be up (``_settle``).
 SETTLE_S = 30.0
+#: a cluster with no worker for this long has its unfinished tasks reported lost
+NO_WORKER_S = 60.0
+#: how often the driver looks at the cluster while no task finishes
+POLL_S = 2.0
+
+
+class NoWorker(RuntimeError):
+    """The cluster had no worker for ``NO_WORKER_S`` while tasks were waiting."""
 
 
 class ChunkLost(RuntimeError):
@@ -160,16 +172,46 @@ class DaskExecutor:
 
     # ------------------------------------------------------------------ running
     def map(self, tasks: Iterable[dict]) -> Iterator[dict]:
-        from distributed import as_completed
+        """Submit every task, then yield results as they finish; a task the cluster gave
+        up (``KilledWorker`` after ``allowed-failures`` dead workers, a lost connection)
+        or that waited ``NO_WORKER_S`` on a cluster without any worker is yielded as
+        ``{"lost": ChunkLost}``."""
+        from distributed import wait
         futures = {}
         for t in tasks:
-            f = self.client.submit(plan_mod.run_chunk_task, **t, pure=False, retries=RETRIES)
+            # no client-side retries: the scheduler already reruns a task whose worker died
+            # (allowed-failures); an exception raised by the task itself would only repeat
+            f = self.client.submit(plan_mod.run_chunk_task, **t, pure=False)
             futures[f] = t["ids"]
-        for f in as_completed(list(futures)):
+        pending = set(futures)
+        alone_since = None
+        while pending:
             try:
-                yield f.result()
-            except Exception as exc:  # noqa: BLE001 - KilledWorker, a lost connection
-                yield {"lost": ChunkLost(futures[f], exc)}
+                done, _ = wait(list(pending), timeout=POLL_S, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                done = set()
+            for f in done:
+                pending.discard(f)
+                try:
+                    yield f.result()
+                except Exception as exc:  # noqa: BLE001 - KilledWorker, a lost connection
+                    yield {"lost": ChunkLost(futures[f], exc)}
+            if done or self._has_workers():
+                alone_since = None
+            elif alone_since is None:
+                alone_since = time.monotonic()
+            elif time.monotonic() - alone_since > NO_WORKER_S:
+                exc = NoWorker(f"the cluster had no worker for {NO_WORKER_S:.0f} s")
+                for f in sorted(pending, key=lambda f: futures[f][0]):
+                    f.cancel()
+                    yield {"lost": ChunkLost(futures[f], exc)}
+                return
+
+    def _has_workers(self) -> bool:
+        try:
+            return self.workers > 0
+        except Exception:  # noqa: BLE001 - a comm error: as good as no worker
+            return False
 
 
 def _worker_versions():
@@ -227,4 +269,4 @@ def executor(workers: int | None = None, scheduler: str | None = None, client=No
     return DaskExecutor(workers=workers, address=scheduler, client=client)
 
 
-__all__ = ["InProcess", "DaskExecutor", "ChunkLost", "executor"]
+__all__ = ["InProcess", "DaskExecutor", "ChunkLost", "NoWorker", "executor"]
