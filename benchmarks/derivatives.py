@@ -4,6 +4,7 @@ primal run, its compile ≤ 2× the primal compile), and their NaN count.
 
     python benchmarks/derivatives.py --json OUT.json [--study studies/mc/aero_uniform.toml]
         [--draws 64] [--duration S] [--repeat 2] [--rule shipped|zero|rhs]
+        [--cut identifier]
 
 For the study's first ``--draws`` draws (one batch): the primal program
 (``engine.run_jit``, what a campaign runs) and the derivative program
@@ -21,6 +22,11 @@ plant, identifier, compensation and metrics still differentiated; the LMI data's
 tangent then unused), ``rhs`` forms the right-hand side's tangent (the LMI data and
 the Newton system's right side differentiated) but no Schur complement or solve. The
 derivatives of these variants are wrong on purpose; only their cost is of use.
+
+``--cut identifier`` stops the tangent at the gray identifier's input (its window), so
+that the identifier's least-squares solve is not differentiated: with ``--rule zero``
+what remains is the plant, the compensation, the tracking state and the metrics. Wrong
+on purpose too; the difference to ``--rule zero`` alone is the identifier's share.
 """
 from __future__ import annotations
 
@@ -44,6 +50,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--rule", choices=("shipped", "zero", "rhs"), default="shipped")
+    ap.add_argument("--cut", choices=("identifier",), default=None)
     a = ap.parse_args(argv)
 
     import jax
@@ -55,6 +62,8 @@ def main(argv=None) -> int:
 
     if a.rule != "shipped":
         _swap_rule(a.rule)
+    if a.cut == "identifier":
+        _cut_identifier()
     st = S.load(a.study)
     if a.duration is not None:
         st = dataclasses.replace(st, sim=dataclasses.replace(st.sim, duration_s=a.duration))
@@ -77,7 +86,7 @@ def main(argv=None) -> int:
     d_first, (out, J) = timed(deriv)
     d_run = min(timed(deriv)[0] for _ in range(a.repeat))
     ok = int(np.sum(np.asarray(out.status) == engine.DRAW_OK))
-    res = {"study": a.study, "rule": a.rule, "draws": a.draws, "duration_s": st.sim.duration_s,
+    res = {"study": a.study, "rule": a.rule, "cut": a.cut, "draws": a.draws, "duration_s": st.sim.duration_s,
            "resolve": st.lmi.resolve, "coefficients": list(names),
            "requirements": int(J.shape[1]),
            "primal": {"first_call_s": p_first, "run_s": p_run,
@@ -92,6 +101,14 @@ def main(argv=None) -> int:
     Path(a.json).write_text(json.dumps(res, indent=1))
     print(json.dumps(res, indent=1))
     return 0
+
+
+def _cut_identifier() -> None:
+    """The identifier's window enters with a zero tangent (module docstring, ``--cut``)."""
+    import jax
+    from hmc_jax.models import gray_id
+    orig = gray_id.identify_window
+    gray_id.identify_window = lambda w, *a, **k: orig(jax.lax.stop_gradient(w), *a, **k)
 
 
 def _swap_rule(rule: str) -> None:
