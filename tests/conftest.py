@@ -74,7 +74,8 @@ def subprocess_env(cache: Path | None = None, **extra: str) -> dict:
 #: with ``--dist loadgroup`` a worker takes a whole group, so the long ones must not
 #: start last. The paper cases' groups are set in tests/test_paper_cases.py, the
 #: process-timing tests' ("processes") in their modules.
-FIRST = ("processes", "test_derivatives.py", "derivatives-aero", "test_form_cli.py", "paper-case4", "paper-small", "paper-case3", "test_robust.py",
+FIRST = ("processes", "test_derivatives.py", "derivatives-aero", "derivatives-aero-central",
+         "derivatives-central", "test_form_cli.py", "paper-case4", "paper-small", "paper-case3", "test_robust.py",
          "test_engine.py", "test_lmi_track.py", "test_generated_bad_input.py")
 #: modules whose tests share no costly fixture: their tests are spread over the workers
 #: one by one instead of running as one group

@@ -136,6 +136,36 @@ def test_closed_loop_margin_derivatives_are_finite_and_match_central_differences
     assert np.median(rel) <= 0.3, np.median(rel)
 
 
+@pytest.mark.xdist_group("derivatives-central")  # its own programs: beside the module's
+@pytest.mark.timeout(1200)
+def test_closed_loop_derivatives_equal_differences_of_the_smooth_reference(tiny):
+    """The issue's 1e-3, on the map whose derivative the implicit rule is: mc_tiny under
+    ``resolve="central"`` (every LMI step a cold solve moved to the central point of the
+    tracking target, a function of the step's data alone: ``engine._central_batch``),
+    4 draws × 3 coefficients × 10 requirements. ``jax.jvp`` of that loop against its
+    central differences at h = 3e-5 of each range, on the entries of the draws whose
+    certificates (every step, every channel) are the same at p ± h as at p: every
+    relative difference ≤ 1e-3 (measured: 13 of the 38 measurable entries, the largest
+    2.6e-4); over all entries the median ≤ 1e-3 (measured 2.6e-7). The step by a sweep
+    (docs/derivatives.md): at h = 1e-3 the median is 4.2 (certificates change within
+    the step on every draw); from 3e-5 down the certificate-steady entries' largest
+    difference grows as 1/h (2.6e-4, 9.6e-4, 2.7e-3, 8.8e-3 at 3e-5, 1e-5, 3e-6, 1e-6:
+    rounding), the entries beyond 1e-3 all in draws whose certificates change."""
+    st, _, table, batch = tiny
+    setup = settings.engine_setup(st, resolve="central")
+    names = G.check_differentiable(st)
+    vals = table[list(names)].to_numpy(float)
+    out, J = G.jacobian(st, setup, batch, vals, names)
+    assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 4
+    assert not np.isnan(J).any()
+    rec = settings.engine_setup(st, resolve="central", record=True)
+    rel, _, kept = _against_differences(st, rec, batch, names, vals, J, 3e-5,
+                                        certificates=True)
+    assert len(rel) >= 20 and np.sum(kept) >= 10, (len(rel), np.sum(kept))
+    assert np.median(rel) <= 1e-3, np.median(rel)
+    assert np.max(rel[kept]) <= 1e-3, np.sort(rel[kept])[-5:]
+
+
 def _aero_short():
     """aero_uniform (the paper's case 4, its ten coefficients uniform over the paper's
     ranges, ``tracking``) shortened to 2 s with the settling time at 1 s."""
@@ -172,16 +202,47 @@ def test_aero_uniform_shortened_derivatives_match_central_differences():
     assert np.median(rel) <= 0.1, np.median(rel)
 
 
-def _against_differences(st, setup, batch, names, vals, J, frac):
+@pytest.mark.xdist_group("derivatives-aero-central")
+@pytest.mark.timeout(1200)
+def test_aero_uniform_shortened_derivatives_equal_differences_of_the_smooth_reference():
+    """The issue's 1e-3 on aero_uniform's case 4 shortened (2 draws × 10 coefficients ×
+    10 requirements, 2 s), on the map whose derivative the implicit rule is
+    (``resolve="central"``, as above): ``jax.jvp`` against central differences at
+    h = 1e-6 of each range, every measurable entry within 1e-3 relative. The sweep
+    (docs/derivatives.md): median 1.4e-7 at h = 1e-4 (53 % within 1e-3: certificates
+    change within the step), 2.2e-8 at 1e-5 (84 %), 1.2e-7 at 1e-6 with every entry
+    within 6.5e-5."""
+    st = _aero_short()
+    setup = settings.engine_setup(st, resolve="central")
+    table = D.sample(st, range(2))
+    batch = D.engine_draws(st, table, seed=st.campaign.seed)
+    names = G.check_differentiable(st)
+    vals = table[list(names)].to_numpy(float)
+    out, J = G.jacobian(st, setup, batch, vals, names)
+    assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 2
+    assert not np.isnan(J).any()
+    rel, same = _against_differences(st, setup, batch, names, vals, J, 1e-6)
+    assert len(rel) >= 20
+    assert np.all(same)
+    assert np.max(rel) <= 1e-3, np.sort(rel)[-5:]
+
+
+def _against_differences(st, setup, batch, names, vals, J, frac, certificates=False):
     """Relative differences and sign agreements of ``J`` against central differences of
     the engine at h = ``frac`` × each range width, on the entries with
-    |∂m/∂p|·width ≥ 1e-3."""
+    |∂m/∂p|·width ≥ 1e-3. ``certificates`` (``setup`` recording trajectories): also
+    whether each entry's draw has the same certificates at p ± h as at p."""
     reqs = requirements(st)
     src = tuple(G._metric_source(r.column) for r in reqs)
     bounds = np.array([r.bound for r in reqs])
-    run = jax.jit(lambda b, v: G._select(
-        engine.run(setup.config, setup.controls, G.with_values(b, names, v)).metrics, src))
-    rel, same = [], []
+
+    def outcome(b, v):
+        o = engine.run(setup.config, setup.controls, G.with_values(b, names, v))
+        return G._select(o.metrics, src), (o.trajectory["certified"] if certificates else 0)
+
+    run = jax.jit(outcome)
+    cert0 = np.asarray(run(batch, vals)[1])
+    rel, same, kept = [], [], []
     for j, n in enumerate(names):
         d = getattr(st.dispersions, n)
         w = d.hi - d.lo
@@ -189,10 +250,16 @@ def _against_differences(st, setup, batch, names, vals, J, frac):
         vp, vm = vals.copy(), vals.copy()
         vp[:, j] += h
         vm[:, j] -= h
-        fd = -(np.asarray(run(batch, vp)) - np.asarray(run(batch, vm))) / (2 * h) / bounds
+        (mp, cp), (mm, cm) = run(batch, vp), run(batch, vm)
+        fd = -(np.asarray(mp) - np.asarray(mm)) / (2 * h) / bounds
         big = np.abs(J[:, :, j]) * w >= 1e-3
         rel += (np.abs(fd - J[:, :, j])[big] / np.abs(J[:, :, j])[big]).tolist()
         same += (np.sign(fd) == np.sign(J[:, :, j]))[big].tolist()
+        if certificates:  # (steps, draws, channels) → per draw
+            steady = np.all((np.asarray(cp) == cert0) & (np.asarray(cm) == cert0), axis=(0, 2))
+            kept += np.broadcast_to(steady[:, None], big.shape)[big].tolist()
+    if certificates:
+        return np.array(rel), np.array(same), np.array(kept, bool)
     return np.array(rel), np.array(same)
 
 

@@ -71,7 +71,7 @@ class EngineConfig(NamedTuple):
     output_bounds: bool
     compensate: bool
     trim: bool
-    resolve: str                      # "every_step" | "cached" | "tracking"
+    resolve: str                      # "every_step" | "cached" | "tracking" | "central"
     theta_tol: float
     solver: lmi.JaxConfig
     record: bool = False              # also return per-step trajectories
@@ -270,7 +270,7 @@ def _identify_and_compensate(cfg: EngineConfig, ctl: Controls, draw: Draw, c: Ca
     A, B, _ = tracking.augmented_system(theta[:, 0], theta[:, 1], theta[:, 2], cfg.dt)
     ymax = jax.vmap(tracking.constraint_bounds)(ctl.angle_max, ctl.rate_max, ycmd)
     skip_bound = (umax <= 0.0) if cfg.input_bound else jnp.zeros_like(y, bool)
-    if cfg.resolve in ("every_step", "tracking"):
+    if cfg.resolve in ("every_step", "tracking", "central"):
         need = ~skip_bound
     else:
         # only f1, f2, g enter the LMI (A, B); m1, m2, Δ act through uc and umax, which
@@ -378,6 +378,43 @@ def _track_batch(cfg: EngineConfig, ctl: Controls, pre: _BeforeLMI, ch: Controll
                 warm=jax.vmap(_where_channel)(need_full, full.warm, ch.warm),
                 track=pick(full.track, tr.track), resolved=need_full,
                 budget_hit=need_full & full.budget_hit)
+
+
+#: ``central``: Newton steps to the central point after the solve, twice (a restart's
+#: recentring, then a tracking step). Measured on one of mc_tiny's problems (β, step 6):
+#: after 4 + 1 the step lengths are 1, ‖F(v) − S‖ is 1e-17 relative and the gap is the
+#: target's to 1e-12; 30 + 30 leave room for problems farther from the path.
+CENTRAL_STEPS = 30
+
+
+def _central_batch(cfg: EngineConfig, ctl: Controls, pre: _BeforeLMI):
+    """``central``: the smooth reference of ``tracking``, for derivative checks (not a
+    mode to fly). Every (draw, channel) pair is solved to convergence from a cold start,
+    the solve's point is moved by 2 × ``CENTRAL_STEPS`` Newton steps (``cfg.track``'s
+    other settings) to the central point of the tracking target,
+
+        F(v; d) = S,   𝒜*(Z) = c,   S Z = μ_t I,   μ_t = gap_target · ã / ν,
+
+    and that point's gain is applied. A converged solve's point depends on where its
+    iterations stopped, and a tracking iterate on where the previous step left it; this
+    point depends on this step's data ``d`` alone, smoothly, and its derivative is the
+    implicit rule's (:mod:`hmc_jax.lmi._jax_implicit` with the moving target). So the
+    closed loop is a smooth map of the coefficients wherever the certificates do not
+    change, its central differences converge, and they must equal ``jax.jvp`` of the
+    same loop (tests/test_derivatives.py; docs/derivatives.md, "A smooth reference")."""
+    tc = cfg.track._replace(recentre=CENTRAL_STEPS, iterations=CENTRAL_STEPS)
+
+    def one(A, B, x, umax, ymax):
+        # a cold start: a warm-started solve's certificate depended on the last step's
+        # point (measured on mc_tiny's β channel at rest: certified or not at p ± 1e-5)
+        p = _problem(cfg, ctl, A, B, x, umax, ymax)
+        sol = _solve_one(cfg, ctl, A, B, x, umax, ymax, lmi.jax_warm_init(p))
+        start = lmi.track_from_warm(p, sol.warm, tc)
+        res, _ = lmi.track_step(p, start._replace(valid=start.valid & sol.certified), tc)
+        return sol._replace(K=res.K[0], Q=res.Q, Y=res.Y, a=res.a, X0=res.X0,
+                            certified=res.certified)
+
+    return jax.vmap(jax.vmap(one))(pre.A, pre.B, pre.x, pre.umax, pre.ymax)
 
 
 def _solve_needed(cfg: EngineConfig, ctl: Controls, pre: _BeforeLMI, warm, one=None):
@@ -498,6 +535,8 @@ def step(cfg: EngineConfig, ctl: Controls, draws: Draw, carry: Carry, k):
         sol = _solve_needed(cfg, ctl, pre, carry.controller.warm)
     elif cfg.resolve == "tracking":
         sol = _track_batch(cfg, ctl, pre, carry.controller)
+    elif cfg.resolve == "central":
+        sol = _central_batch(cfg, ctl, pre)
     else:
         sol = _solve_batch(cfg, ctl, pre, carry.controller.warm)
     return jax.vmap(lambda d, c, p, s: _apply_and_advance(cfg, ctl, d, c, p, s, k))(draws, carry, pre, sol)
