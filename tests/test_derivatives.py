@@ -241,7 +241,7 @@ def _against_differences(st, setup, batch, names, vals, J, frac, certificates=Fa
         return G._select(o.metrics, src), (o.trajectory["certified"] if certificates else 0)
 
     run = jax.jit(outcome)
-    cert0 = np.asarray(run(batch, vals)[1])
+    cert0 = np.asarray(run(batch, vals)[1]) if certificates else None
     rel, same, kept = [], [], []
     for j, n in enumerate(names):
         d = getattr(st.dispersions, n)
