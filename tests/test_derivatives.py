@@ -130,7 +130,7 @@ def test_closed_loop_margin_derivatives_are_finite_and_match_central_differences
     names, vals, out, J = jac
     assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 4
     assert not np.isnan(J).any()
-    rel, same = _against_differences(st, setup, batch, names, vals, J, 1e-2)
+    rel, same, _ = _against_differences(st, setup, batch, names, vals, J, 1e-2)
     assert len(rel) >= 10
     assert np.mean(same) >= 0.9, np.mean(same)
     assert np.median(rel) <= 0.3, np.median(rel)
@@ -196,7 +196,7 @@ def test_aero_uniform_shortened_derivatives_match_central_differences():
     assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 2
     reqs = requirements(st)
     assert J.shape == (2, len(reqs), 10) and not np.isnan(J).any()
-    rel, same = _against_differences(st, setup, batch, names, vals, J, 1e-2)
+    rel, same, _ = _against_differences(st, setup, batch, names, vals, J, 1e-2)
     assert len(rel) >= 20
     assert np.mean(same) >= 0.9, np.mean(same)
     assert np.median(rel) <= 0.1, np.median(rel)
@@ -221,7 +221,7 @@ def test_aero_uniform_shortened_derivatives_equal_differences_of_the_smooth_refe
     out, J = G.jacobian(st, setup, batch, vals, names)
     assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 2
     assert not np.isnan(J).any()
-    rel, same = _against_differences(st, setup, batch, names, vals, J, 1e-6)
+    rel, same, _ = _against_differences(st, setup, batch, names, vals, J, 1e-6)
     assert len(rel) >= 20
     assert np.all(same)
     assert np.max(rel) <= 1e-3, np.sort(rel)[-5:]
@@ -230,8 +230,9 @@ def test_aero_uniform_shortened_derivatives_equal_differences_of_the_smooth_refe
 def _against_differences(st, setup, batch, names, vals, J, frac, certificates=False):
     """Relative differences and sign agreements of ``J`` against central differences of
     the engine at h = ``frac`` × each range width, on the entries with
-    |∂m/∂p|·width ≥ 1e-3. ``certificates`` (``setup`` recording trajectories): also
-    whether each entry's draw has the same certificates at p ± h as at p."""
+    |∂m/∂p|·width ≥ 1e-3: ``(rel, same, kept)``. ``certificates`` (``setup`` recording
+    trajectories): ``kept`` says whether each entry's draw has the same certificates at
+    p ± h as at p (else None)."""
     reqs = requirements(st)
     src = tuple(G._metric_source(r.column) for r in reqs)
     bounds = np.array([r.bound for r in reqs])
@@ -258,9 +259,7 @@ def _against_differences(st, setup, batch, names, vals, J, frac, certificates=Fa
         if certificates:  # (steps, draws, channels) → per draw
             steady = np.all((np.asarray(cp) == cert0) & (np.asarray(cm) == cert0), axis=(0, 2))
             kept += np.broadcast_to(steady[:, None], big.shape)[big].tolist()
-    if certificates:
-        return np.array(rel), np.array(same), np.array(kept, bool)
-    return np.array(rel), np.array(same)
+    return np.array(rel), np.array(same), (np.array(kept, bool) if certificates else None)
 
 
 @settings_h(max_examples=4, deadline=None, derandomize=True,
