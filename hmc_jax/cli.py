@@ -256,27 +256,36 @@ def _cmd_rare(args) -> int:
                    study=study, text=text, method=args.method, requirement=args.requirement,
                    defensive=args.defensive)
     r = _json.loads((out / "manifest.json").read_text())["rare"]
+    print(rare_summary(out, r, args.method), file=sys.stderr)
+    return 0
+
+
+def rare_summary(out, r: dict, method: str) -> str:
+    """The terminal's line for a ``rare`` folder ``out`` from its manifest's ``rare``
+    part ``r``: a FORM run that did not converge says that β is its last iterate's, and
+    an estimate with no failing sample gives its one-sided bound (or says there is none),
+    never a blank or "n/a" (issue 30)."""
     p, ci = r["probability"], r["interval"]
     fmt = lambda v: "n/a" if v is None else f"{v:.3g}"  # noqa: E731
-    if args.method == "form":
-        how = (f"FORM β = {fmt(r['beta'])}, p_f(FORM) = Φ(−β) = {fmt(r['pf_form'])} "
-               "(HL-RF " + ("converged in" if r["hlrf_stopped"] == "converged" else
-                            f"stopped ({r['hlrf_stopped']}) after")
-               + f" {r['iterations']} iterations, "
-               f"{r['derivative_evaluations']} flights with derivatives); importance "
-               f"sampling at the design point"
+    if method == "form":
+        from .analysis.robust_report import design_point_text, interval_text
+        converged = r["hlrf_stopped"] == "converged"
+        how = (design_point_text(converged, r["hlrf_stopped"], r["iterations"], r["beta"],
+                                 r["pf_form"], fmt)
+               + f"; {r['derivative_evaluations']} flights with derivatives; importance "
+               "sampling at the " + ("design point" if converged else "last iterate")
                + (f" (defensive mixture λ = {r['defensive']:g})" if r.get("defensive") else "")
                + ": ")
         src = f"from {r['evaluations']} simulations, {r['failing']} failing"
+        spread = interval_text(ci, r.get("one_sided", False), r.get("bound_basis"), fmt)
     else:
         how, src = "", (f"from {len(r['runs'])} subset simulation run(s), "
                         f"{r['evaluations']} simulations, {r['failing']} failing samples")
-    print(f"{out}: {how}failure probability {fmt(p)} (CoV {fmt(r['cov'])}, 95 % interval "
-          f"[{fmt(ci[0])}, {fmt(ci[1])}]) {src}"
-          + ("" if r["reached_target"] else
-             f"; the target CoV {r['target_cov']:g} was NOT reached within the budget"),
-          file=sys.stderr)
-    return 0
+        spread = f"95 % interval [{fmt(ci[0])}, {fmt(ci[1])}]"
+    cov = "undefined with no failing sample" if p == 0 else fmt(r["cov"])
+    return (f"{out}: {how}failure probability {fmt(p)} (CoV {cov}, {spread}) {src}"
+            + ("" if r["reached_target"] else
+               f"; the target CoV {r['target_cov']:g} was NOT reached within the budget"))
 
 
 def _cmd_margin(args) -> int:

@@ -403,11 +403,48 @@ def test_defensive_zero_is_the_plain_density_draw_for_draw():
 
 
 def test_importance_sampling_without_a_failure_does_not_converge():
+    """No failing sample: p̂ = 0, δ undefined, and the interval is one-sided, (0, upper):
+    with λ = 0 the rule of three on the weights' Kish size (a finite number, never inf
+    or the "n/a" of issue 30); with λ > 0 the bound (1 − 0.05^(1/n))/λ."""
     r = importance_sampling(lambda z: np.ones(len(z)), [1.0, 0.0], n_per_batch=50,
                             max_samples=120)
-    assert (r.probability, r.cov, r.interval, r.samples) == (0.0, math.inf, (0.0, math.inf),
-                                                             120)
-    assert not r.converged and r.failures == 0
+    assert (r.probability, r.cov, r.samples) == (0.0, math.inf, 120)
+    assert not r.converged and r.failures == 0 and r.one_sided
+    n_e = r.weights.sum() ** 2 / np.sum(r.weights ** 2)
+    assert 1.0 <= n_e < 120 and r.bound_basis == "effective_sample_size"
+    assert r.interval == (0.0, pytest.approx(1.0 - 0.05 ** (1.0 / n_e), rel=1e-12))
+    d = importance_sampling(lambda z: np.ones(len(z)), [1.0, 0.0], n_per_batch=50,
+                            max_samples=120, defensive=0.3)
+    assert d.one_sided and d.bound_basis == "defensive"
+    assert d.interval == (0.0, pytest.approx((1.0 - 0.05 ** (1.0 / 120)) / 0.3, rel=1e-12))
+    # a failing sample: two-sided again
+    f = importance_sampling(lambda z: 2.0 - z[:, 0], [2.0], n_per_batch=50, max_samples=100)
+    assert f.failures > 0 and not f.one_sided and f.bound_basis == "lognormal"
+    assert 0.0 < f.interval[0] < f.probability < f.interval[1]
+
+
+def test_zero_failure_bound_against_clopper_pearson():
+    """Crude Monte Carlo as importance sampling (every weight 1, n_e = n): the bound is
+    the exact one-sided Clopper-Pearson bound for 0 events in n (scipy's beta quantile,
+    Clopper & Pearson 1934), about 3/n (the rule of three); λ > 0 divides the sampling
+    density's bound by λ (every weight ≤ 1/λ), capped at 1; weights whose Kish size is
+    below one give no bound at all."""
+    from scipy.stats import beta as beta_dist
+
+    from hmc_jax.robust.form import zero_failure_bound
+    for n in (10, 40, 300, 3000):
+        up, basis = zero_failure_bound(np.ones(n), 0.0)
+        assert basis == "effective_sample_size"
+        assert up == pytest.approx(beta_dist.ppf(0.95, 1, n), rel=1e-10)
+        assert up < 3.0 / n and (n < 300 or up == pytest.approx(3.0 / n, rel=0.01))
+        upd, basis = zero_failure_bound(np.ones(n), 0.25)
+        assert basis == "defensive"
+        assert upd == pytest.approx(min(1.0, beta_dist.ppf(0.95, 1, n) / 0.25), rel=1e-10)
+    assert zero_failure_bound(np.ones(3), 0.5)[0] == 1.0  # capped
+    # one weight carries everything: n_e = 1 → the bound of one sample, 0.95
+    assert zero_failure_bound(np.array([1.0, 1e-12, 1e-12]), 0.0)[0] == pytest.approx(
+        0.95, rel=1e-9)
+    assert zero_failure_bound(np.zeros(5), 0.0) == (1.0, "none")
 
 
 @pytest.mark.parametrize("kwargs, field", [

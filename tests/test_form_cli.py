@@ -237,6 +237,7 @@ def test_a_folder_of_another_mixture_is_refused_naming_defensive(form_folder, ca
     assert {p.name: p.stat().st_mtime_ns for p in form_folder.iterdir()} == before
 
 
+@pytest.mark.slow
 def test_form_of_one_requirement(tmp_path):
     """``--requirement input_de`` (the elevator bound, rare_tiny's failure mode): the
     limit state is its own margin; the default folder name says so."""
@@ -256,6 +257,7 @@ def test_form_of_one_requirement(tmp_path):
     assert default_out(load(TINY_RARE), "form", "input_de").name == "rare_tiny-rare-form-input_de"
 
 
+@pytest.mark.slow
 def test_form_with_a_defensive_mixture(tmp_path):
     """``--defensive 0.3``: about 30 % of the importance samples come from the nominal
     density (``from_nominal``), every weight is φ(z)/q(z) ≤ 1/0.3 with
@@ -290,6 +292,56 @@ def test_form_with_a_defensive_mixture(tmp_path):
             f"carry {share:.0%} of the estimate") in md
 
 
+@pytest.mark.slow
+def test_a_run_that_stops_short_says_so_and_no_failure_gives_a_bound(tmp_path, capsys):
+    """Issue 30's two defects. ``--requirement alpha_tracking``: HL-RF stops by its line
+    search (measured: after 3 iterations, at β = 4.75): form.json, the terminal and the
+    report say it did not converge and that β is then not a reliability index (they
+    printed β and Φ(−β) as a design point's). An importance sample with no failing row
+    (the manifest's and form.json's estimate doctored to none, as a run whose samples
+    all pass writes them: :func:`hmc_jax.robust.form.zero_failure_bound`): the terminal
+    and the report give the one-sided 95 % bound and its basis, or say plainly that
+    none can be given, never "n/a"."""
+    from hmc_jax.cli import rare_summary
+    out = tmp_path / "short"
+    assert main(["rare", str(TINY_RARE), *FORM_ARGS, "--budget", str(BATCH), "--requirement",
+                 "alpha_tracking", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    res = json.loads((out / "form.json").read_text())
+    assert not res["converged"] and res["stopped"] == "line_search", res["stopped"]
+    assert res["beta_is_reliability_index"] is False
+    assert "not a reliability index" in res["warning"] and "line_search" in res["warning"]
+    assert "HL-RF did NOT converge (stopped: line_search" in err
+    assert "not a reliability index" in err and "last iterate" in err and "n/a" not in err
+    s = res["importance_sampling"]
+    if s["failures"]:
+        assert not s["one_sided"] and s["bound_basis"] == "lognormal"
+    else:
+        assert s["one_sided"] and s["bound_basis"] in ("effective_sample_size", "none")
+    md = write_report(out, tmp_path / "report")["md"].read_text()
+    lead = md.split("\n\n")[1]  # the report's lead, after its title
+    assert "HL-RF did NOT converge" in lead and "not a reliability index" in lead
+    assert "n/a" not in lead
+
+    # no failing sample, as the sampler reports it (λ = 0: the effective-size estimate)
+    r = json.loads((out / "manifest.json").read_text())["rare"]
+    none = dict(r, probability=0.0, cov=None, interval=[0.0, 0.0731], one_sided=True,
+                bound_basis="effective_sample_size", failing=0, reached_target=False)
+    line = rare_summary(out, none, "form")
+    assert "n/a" not in line and "one-sided 95 % upper bound 0.0731" in line
+    assert "effective sample size" in line and "CoV undefined" in line
+    line = rare_summary(out, dict(none, interval=[0.0, 1.0], bound_basis="none"), "form")
+    assert "no upper bound can be given" in line and "n/a" not in line
+    res["importance_sampling"].update(probability=0.0, cov=None, interval=[0.0, 0.0731],
+                                      one_sided=True, bound_basis="effective_sample_size",
+                                      failures=0, converged=False)
+    (out / "form.json").write_text(json.dumps(res))
+    md = write_report(out, tmp_path / "report2")["md"].read_text()
+    lead = md.split("\n\n")[1]
+    assert "no failing sample: one-sided 95 % upper bound 0.0731" in lead and "n/a" not in lead
+
+
+@pytest.mark.slow
 def test_subset_simulation_of_one_requirement(tmp_path):
     """``rare --requirement input_de`` (subset simulation, 50 chains: the importance
     sampling's batch size, no new program): the limit state is that margin, named in

@@ -31,7 +31,7 @@ import pandas as pd  # noqa: E402
 from . import statistics as analysis  # noqa: E402
 from .plots import axis_limits, off_scale_note  # noqa: E402
 from . import local_sensitivity, regions, robust_report  # noqa: E402
-from .robust_report import WORST_FILE, worst_table  # noqa: E402
+from .robust_report import WORST_FILE, design_point_text, interval_text, worst_table  # noqa: E402
 from .robust_report import png_base64 as _png  # noqa: E402
 from .tables import html_table, markdown_table  # noqa: E402
 from ..errors import AnalysisError  # noqa: E402
@@ -623,21 +623,21 @@ def _form_part(folder, df, manifest, figs):
     ci = s["interval"]
     dp = res["design_point"]["values"]
     lead = (f"FORM (improved HL-RF from the nominal point, limit state "
-            f"{res['limit_state']}): β = {fmt(res['beta'])}, p_f(FORM) = Φ(−β) = "
-            f"{fmt(res['pf_form'])} (HL-RF "
-            + ("converged in" if res["converged"] else f"stopped ({res['stopped']}) after")
-            + f" {res['iterations']} iterations"
+            f"{res['limit_state']}): "
+            + design_point_text(res["converged"], res["stopped"], res["iterations"],
+                                res["beta"], res["pf_form"], fmt)
             + ("" if res["converged"] else
-               "; not converged: β and p_f(FORM) are those of its last iterate, which the "
-               "importance sampling estimate does not depend on")
-            + f"). Importance sampling at the design point"
+               " (the importance sampling estimate below does not depend on it)")
+            + ". Importance sampling at the "
+            + ("design point" if res["converged"] else "last iterate")
             + (f" (defensive mixture: {s['defensive']:.0%} of the draws from the nominal "
                f"density, {s['from_nominal']} of them{_nominal_share(df, res)})"
                if s.get("defensive") else "")
             + ": failure probability "
-            f"{fmt(s['probability'])}, coefficient of variation {fmt(s['cov'])}, 95 % "
-            f"interval [{fmt(ci[0])}, {fmt(ci[1])}], from {s['samples']} simulations, "
-            f"{s['failures']} failing"
+            f"{fmt(s['probability'])}, coefficient of variation "
+            + ("undefined" if not s["probability"] else fmt(s["cov"])) + ", "
+            + interval_text(ci, s.get("one_sided", False), s.get("bound_basis"), fmt)
+            + f", from {s['samples']} simulations, {s['failures']} failing"
             + ("" if s["converged"] else
                f" (the target CoV {s['target_cov']:g} was NOT reached)")
             + _weight_note(s)

@@ -324,3 +324,35 @@ def worst_table(result: dict) -> pd.DataFrame:
                                                    for k, v in w["coefficients"].items()),
             "replay": w["replay"]})
     return pd.DataFrame(out)
+
+
+_BASIS_TEXT = {
+    "defensive": "every weight of the defensive mixture is at most 1/λ: a bound",
+    "effective_sample_size": "the rule of three on the weights' effective sample size: an "
+                             "estimate, since the weights of λ = 0 are unbounded",
+}
+
+
+def interval_text(interval, one_sided: bool, basis: str | None, fmt) -> str:
+    """How an importance sampling estimate's 95 % interval reads on the terminal and in
+    the report: two-sided, or with no failing sample the one-sided upper bound and its
+    basis (:func:`hmc_jax.robust.form.zero_failure_bound`), or plainly none."""
+    lo, hi = interval
+    if not one_sided:
+        return f"95 % interval [{fmt(lo)}, {fmt(hi)}]"
+    if basis not in _BASIS_TEXT:  # "none"
+        return ("no failing sample, and no upper bound can be given from these samples "
+                "(as a sample of the nominal density their effective size is below one)")
+    return (f"no failing sample: one-sided 95 % upper bound {fmt(hi)} "
+            f"({_BASIS_TEXT[basis]})")
+
+
+def design_point_text(converged: bool, stopped: str, iterations: int, beta, pf, fmt) -> str:
+    """β and Φ(−β) as a converged HL-RF run gives them, or, for one that stopped short,
+    said to be its last iterate's (not a reliability index)."""
+    if converged:
+        return (f"FORM β = {fmt(beta)}, p_f(FORM) = Φ(−β) = {fmt(pf)} (HL-RF converged in "
+                f"{iterations} iterations)")
+    return (f"HL-RF did NOT converge (stopped: {stopped}, after {iterations} iterations): "
+            f"β = {fmt(beta)} is the distance of its last iterate, not a reliability "
+            f"index, and Φ(−β) = {fmt(pf)} is not a FORM estimate")

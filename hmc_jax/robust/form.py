@@ -117,7 +117,17 @@ draw. Draws come in batches of ``n_per_batch`` until δ ≤
 ``target_cov`` with at least one failure, or ``max_samples``. The 95 % interval is
 lognormal, p̂·exp(±1.96 √ln(1 + δ²)) (``subset.lognormal_interval``): it stays positive
 and has a longer upper side, as the distribution of an importance-sampling mean has
-(a rare large weight pulls it up), and reads the same as subset simulation's. Values of
+(a rare large weight pulls it up), and reads the same as subset simulation's.
+
+With no failing sample p̂ = 0 and δ is undefined: there is no two-sided interval, only a
+one-sided 95 % upper bound, and only where the samples carry information about the
+nominal density (:func:`zero_failure_bound`). With λ > 0 every weight is ≤ 1/λ, so
+p = E_q[w·1_F] ≤ P_q(F)/λ, and P_q(F) ≤ 1 − 0.05^(1/n) at 95 % (Clopper-Pearson with no
+event in n): p ≤ (1 − 0.05^(1/n))/λ, a bound. With λ = 0 the weights are unbounded and
+no bound follows from the samples alone; the rule of three on their Kish effective size
+n_e = (Σw)²/Σw², 1 − 0.05^(1/n_e), is what they are worth as a sample of the nominal
+density (crude Monte Carlo: w = 1, n_e = n, the exact bound), an estimate of a bound,
+and none at all (1) when n_e < 1. Values of
 g: −inf is a failure, nan is not (a failed evaluation is not evidence of failure), as in
 :mod:`hmc_jax.robust.subset`; the raw values are kept in ``ISResult.g``.
 """
@@ -179,7 +189,10 @@ class ISResult:
 
     probability: p̂ (0 when no draw failed)
     cov:         δ = √(s²/n)/p̂ (inf when no draw failed)
-    interval:    95 % lognormal interval ((0, inf) when no draw failed)
+    interval:    95 % lognormal interval; when no draw failed, (0, upper) with the
+                 one-sided 95 % upper bound of :func:`zero_failure_bound`
+    one_sided:   no draw failed: ``interval`` is (0, a one-sided upper bound)
+    bound_basis: how ``interval``'s upper end was found (``zero_failure_bound``)
     samples:     n, the draws evaluated
     failures:    draws with g < 0
     converged:   δ ≤ target_cov with at least one failure
@@ -201,6 +214,33 @@ class ISResult:
     weights: np.ndarray
     nominal: np.ndarray
     defensive: float
+    one_sided: bool = False
+    bound_basis: str = "lognormal"
+
+
+#: :attr:`ISResult.bound_basis` of a zero-failure bound: rigorous with λ > 0, an estimate
+#: from the effective sample size with λ = 0, none when that size is below one
+BOUND_BASES = ("lognormal", "defensive", "effective_sample_size", "none")
+
+
+def zero_failure_bound(weights, defensive: float, confidence: float = 0.95):
+    """``(upper, basis)``: a one-sided upper bound of p at ``confidence`` when none of
+    the n importance samples failed (module docstring).
+
+    λ > 0: ``min(1, (1 − (1 − c)^(1/n))/λ)``, basis ``"defensive"`` (every weight ≤ 1/λ:
+    a bound). λ = 0: ``1 − (1 − c)^(1/n_e)`` with the Kish size n_e = (Σw)²/Σw² of the
+    weights, basis ``"effective_sample_size"`` (an estimate: the weights are unbounded);
+    when n_e < 1 (or no weight is positive) the samples say nothing of the nominal
+    density: 1, basis ``"none"``."""
+    w = np.asarray(weights, dtype=float)
+    alpha = 1.0 - confidence
+    if defensive > 0.0:
+        return min(1.0, -math.expm1(math.log(alpha) / w.size) / defensive), "defensive"
+    s1, s2 = float(np.sum(w)), float(np.sum(w ** 2))
+    n_e = s1 ** 2 / s2 if s2 > 0 and math.isfinite(s1) and math.isfinite(s2) else 0.0
+    if n_e < 1.0:
+        return 1.0, "none"
+    return -math.expm1(math.log(alpha) / n_e), "effective_sample_size"
 
 
 def hlrf(g: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], d: int, *,
@@ -372,10 +412,20 @@ def importance_sampling(g_values: Callable[[np.ndarray], np.ndarray], design_poi
         if p > 0 and cov <= target_cov:
             break
     g_all = np.concatenate(gs)
-    return ISResult(probability=p, cov=cov, interval=lognormal_interval(p, cov), samples=n,
-                    failures=int(np.sum(g_all < 0.0)), converged=p > 0 and cov <= target_cov,
-                    z=np.concatenate(zs), g=g_all, weights=np.concatenate(ws),
-                    nominal=np.concatenate(nom), defensive=lam)
+    w_all = np.concatenate(ws)
+    failures = int(np.sum(g_all < 0.0))
+    if p > 0:
+        interval, basis = lognormal_interval(p, cov), "lognormal"
+    elif failures == 0:  # no failing sample: a one-sided bound, or none
+        upper, basis = zero_failure_bound(w_all, lam)
+        interval = (0.0, upper)
+    else:  # failing samples whose weights all underflowed to 0: nothing to bound by
+        interval, basis = (0.0, 1.0), "none"
+    return ISResult(probability=p, cov=cov, interval=interval, samples=n,
+                    failures=failures, converged=p > 0 and cov <= target_cov,
+                    z=np.concatenate(zs), g=g_all, weights=w_all,
+                    nominal=np.concatenate(nom), defensive=lam, one_sided=p == 0,
+                    bound_basis=basis)
 
 
 def _number(x) -> bool:

@@ -133,8 +133,11 @@ def run_form(study_path: Path, out: Path, study: Study, text: str, *, target_cov
     ``iterations``, ``derivative_evaluations`` (points evaluated with derivatives),
     ``derivative_flights`` (engine batch slots, padding included; of them
     ``derivative_flights_flown`` by this process, the others read back), ``stopped`` (the HL-RF
-    stop reason), ``history``; ``importance_sampling``: ``probability``, ``cov``,
-    ``interval`` (95 %), ``samples``, ``failures``, ``converged``, ``defensive`` (λ) and
+    stop reason), ``beta_is_reliability_index`` (HL-RF converged) and ``warning`` (why
+    not, else null), ``history``; ``importance_sampling``: ``probability``, ``cov``,
+    ``interval`` (95 %; with no failing sample (0, a one-sided upper bound):
+    ``one_sided``, ``bound_basis``, :func:`hmc_jax.robust.form.zero_failure_bound`),
+    ``samples``, ``failures``, ``converged``, ``defensive`` (λ) and
     ``from_nominal`` (the draws of the nominal component),
     ``failing_weight_ess`` ((Σw)²/Σw² over the failing samples: how many of them carry
     the estimate) and ``largest_weight_share`` (the largest failing weight over their
@@ -241,6 +244,14 @@ def _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
                          "distance": float(np.linalg.norm(z_star))},
         "alpha": named(res.alpha),
         "iterations": res.iterations, "converged": res.converged, "stopped": res.stopped,
+        # β is a reliability index only at a design point: a stopped run's is the
+        # distance of its last iterate, and Φ(−β) no FORM estimate (issue 30)
+        "beta_is_reliability_index": res.converged,
+        "warning": (None if res.converged else
+                    f"HL-RF did not converge (stopped: {res.stopped}, after "
+                    f"{res.iterations} iterations): beta is the distance of its last "
+                    "iterate, not a reliability index, and pf_form = Phi(-beta) is not a "
+                    "FORM estimate; the importance sampling estimate does not rely on it"),
         "derivative_evaluations": res.evaluations, "derivative_calls": res.calls,
         "derivative_flights": diff.batches * diff.batch,
         "derivative_flights_flown": diff.flown, "derivative_batch": diff.batch,
@@ -251,7 +262,8 @@ def _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
         "importance_sampling": {
             "probability": isr.probability, "cov": isr.cov, "interval": list(isr.interval),
             "confidence": 0.95, "samples": isr.samples, "failures": isr.failures,
-            "converged": isr.converged, "target_cov": target_cov, "batch": n,
+            "converged": isr.converged, "one_sided": isr.one_sided,
+            "bound_basis": isr.bound_basis, "target_cov": target_cov, "batch": n,
             "budget": budget, "seed": seed, "seconds": time.perf_counter() - t0,
             "simulated": ev.flown, "failing_weight_ess": ess,
             "largest_weight_share": share, "defensive": lam,
@@ -267,7 +279,9 @@ def _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
                  "interval": list(isr.interval), "confidence": 0.95,
                  "target_cov": target_cov, "reached_target": bool(isr.converged),
                  "defensive": lam,
+                 "one_sided": isr.one_sided, "bound_basis": isr.bound_basis,
                  "beta": res.beta, "pf_form": res.pf, "hlrf_stopped": res.stopped,
+                 "hlrf_converged": res.converged,
                  "iterations": res.iterations,
                  "derivative_evaluations": res.evaluations,
                  "batch": n, "budget": budget, "evaluations": len(rows),
