@@ -4,7 +4,7 @@ primal run, its compile ≤ 2× the primal compile), and their NaN count.
 
     python benchmarks/derivatives.py --json OUT.json [--study studies/mc/aero_uniform.toml]
         [--draws 64] [--duration S] [--repeat 2] [--rule shipped|zero|rhs]
-        [--cut identifier]
+        [--cut identifier] [--save-jacobian J.npy] [--compare J.npy]
 
 For the study's first ``--draws`` draws (one batch): the primal program
 (``engine.run_jit``, what a campaign runs) and the derivative program
@@ -27,19 +27,25 @@ derivatives of these variants are wrong on purpose; only their cost is of use.
 that the identifier's least-squares solve is not differentiated: with ``--rule zero``
 what remains is the plant, the compensation, the tracking state and the metrics. Wrong
 on purpose too; the difference to ``--rule zero`` alone is the identifier's share.
+
+``--save-jacobian`` keeps the (draws, requirements, coefficients) array; ``--compare``
+reads one (another commit's, the same draws) and reports the largest and median
+relative difference of the entries both have finite and above 1e-12 of the largest
+(issue 30's "derivative values unchanged to 1e-8"). Every result records the CPU (model
+and vector instruction set) and the LMI kernel path (benchmarks/_machine.py).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
-import platform
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
 def main(argv=None) -> int:
@@ -51,6 +57,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--rule", choices=("shipped", "zero", "rhs"), default="shipped")
     ap.add_argument("--cut", choices=("identifier",), default=None)
+    ap.add_argument("--save-jacobian", default=None)
+    ap.add_argument("--compare", default=None)
     a = ap.parse_args(argv)
 
     import jax
@@ -58,6 +66,7 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     from hmc_jax import study as S
     from hmc_jax.campaign import draws as D, gradients as G
+    import _machine
     from hmc_jax.loops import engine, settings
 
     if a.rule != "shipped":
@@ -96,8 +105,18 @@ def main(argv=None) -> int:
            "run_ratio": d_run / p_run, "compile_ratio": (d_first - d_run) / (p_first - p_run),
            "nan_entries": int(np.isnan(J[np.asarray(out.status) == engine.DRAW_OK]).sum()),
            "entries": int(J[np.asarray(out.status) == engine.DRAW_OK].size), "ok_draws": ok,
-           "machine": {"cpu": platform.processor() or platform.machine(),
-                       "devices": [str(d) for d in jax.devices()]}}
+           "machine": _machine.info()}
+    if a.save_jacobian:
+        np.save(a.save_jacobian, J)
+    if a.compare:
+        ref = np.load(a.compare)
+        both = np.isfinite(ref) & np.isfinite(J)
+        big = both & (np.abs(ref) > 1e-12 * np.nanmax(np.abs(ref)))
+        rel = np.abs(J[big] - ref[big]) / np.abs(ref[big])
+        res["against"] = {"file": a.compare, "entries": int(big.sum()),
+                          "finite_pattern_equal": bool(np.array_equal(np.isfinite(ref),
+                                                                      np.isfinite(J))),
+                          "max_rel": float(rel.max()), "median_rel": float(np.median(rel))}
     Path(a.json).write_text(json.dumps(res, indent=1))
     print(json.dumps(res, indent=1))
     return 0

@@ -1,5 +1,6 @@
 """Test-suite instrumentation (kept outside the project while measuring the old tree):
-every JAX compilation with the test that was running (PYTEST_CURRENT_TEST is
+every JAX compilation (and its tracing and lowering, which the persistent cache does
+not save) with the test that was running (PYTEST_CURRENT_TEST is
 inherited by child processes), appended to $HMC_COMPILE_LOG. Handlers sit on two
 leaf loggers with propagate off, so nothing reaches stderr or pytest's capture."""
 import logging
@@ -11,8 +12,9 @@ if _path:
     class _H(logging.Handler):
         def emit(self, record):
             msg = record.msg if isinstance(record.msg, str) else ""
-            if not (msg.startswith("Finished XLA compilation") or "compilation cache hit" in msg
-                    or "COMPILATION CACHE MISS" in msg):
+            if not (msg.startswith(("Finished XLA compilation", "Finished tracing",
+                                    "Finished jaxpr to MLIR"))
+                    or "compilation cache hit" in msg or "COMPILATION CACHE MISS" in msg):
                 return
             try:
                 text = record.getMessage().splitlines()[0][:200]

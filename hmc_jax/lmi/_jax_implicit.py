@@ -106,6 +106,10 @@ def _implicit_point_jvp(st, margin, a_index, unroll, rel, primals, tangents):
     nu = sum(Si.shape[0] * Si.shape[1] for Si in S)
     mu = rel * jnp.abs(v[a_index]) / nu if rel > 0.0 else ipm._tr(S, Z) / nu
     groups, _ = affine_blocks(st, jax.lax.stop_gradient(data), margin)
+    # ``unroll`` as the primal's: the loop form would compile the derivative program
+    # ~20 % faster but moves the tangents by up to 1.5e-4 of a requirement's scale
+    # (the Schur system's conditioning amplifies another rounding order; measured,
+    # docs/derivatives.md "Cost"), so it is the caller's choice, not this rule's
     solve, Sinv, ok = _factor(groups, S, Z, a_index, unroll, rel)
 
     def rhs_of(d):

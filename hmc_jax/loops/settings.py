@@ -90,8 +90,8 @@ class EngineSetup(NamedTuple):
 
 
 def engine_config(study: Study, *, resolve: str | None = None, theta_tol: float | None = None,
-                  solver: lmi.JaxConfig | None = None,
-                  record: bool = False) -> engine.EngineConfig:
+                  solver: lmi.JaxConfig | None = None, record: bool = False,
+                  unroll: bool = True) -> engine.EngineConfig:
     """Static structure of ``study`` for the engine.
 
     ``resolve``, ``theta_tol`` default to the study's ``[lmi]`` values; ``solver`` to a
@@ -99,13 +99,17 @@ def engine_config(study: Study, *, resolve: str | None = None, theta_tol: float 
     per warm solve and ``COLD_ITERATIONS`` for a cold one (the first solve of a draw),
     each element of a batch stopping on its own budget and convergence (so a draw's
     result does not depend on its batch-mates); ``unroll=True``: the small
-    factorisations unrolled, faster to run for a longer compile.
+    factorisations unrolled, faster to run for a longer compile. ``unroll=False`` (with
+    the default solver) is their loop form: the same arithmetic in another order, a
+    derivative program compiled in ~0.6 of the time (measured: 54 s against 89 s for
+    aero_uniform, docs/derivatives.md "Cost"), whose values differ from the unrolled
+    form's by rounding, which the closed loop's discrete decisions can amplify.
     """
     s0 = channel_settings(study, study.channels[0])
     m = study.mpc
     if solver is None:
         solver = lmi.JaxConfig(ipm=lmi.IPMConfig(max_iter=study.lmi.iterations,
-                                                 cold_iter=COLD_ITERATIONS, unroll=True))
+                                                 cold_iter=COLD_ITERATIONS, unroll=unroll))
     return engine.EngineConfig(
         plant=study.sim.plant, channels=study.channels, n_steps=study.n_steps,
         dt=study.sim.dt_s, substeps=study.sim.substeps,
