@@ -75,17 +75,39 @@ def subprocess_env(cache: Path | None = None, **extra: str) -> dict:
 #: start last. The paper cases' groups are set in tests/test_paper_cases.py, the
 #: process-timing tests' ("processes") in their modules.
 FIRST = ("processes", "test_derivatives.py", "derivatives-aero", "derivatives-aero-central",
-         "derivatives-central", "test_form_cli.py", "paper-case4", "paper-small", "paper-case3", "test_robust.py",
-         "test_engine.py", "test_lmi_track.py", "test_generated_bad_input.py")
+         "derivatives-central", "test_form_cli.py", "paper-case4", "paper-small", "paper-case3",
+         "test_robust.py", "lmi-track", "test_engine.py", "test_generated_bad_input.py")
 #: modules whose tests share no costly fixture: their tests are spread over the workers
 #: one by one instead of running as one group
 SPREAD = ("test_studies.py",)
 
 
+#: module-scoped fixtures that take more than ~20 s to build on 2 cores (measured,
+#: docs/testing.md): every test that asks for one is ``slow``, so the fast tier
+#: (``-m "not slow"``) never builds them; tests slow on their own carry the marker
+SLOW_FIXTURES = {
+    "test_derivatives.py": {"jac", "tiny_central", "aero_tracking", "aero_central"},
+    "test_engine.py": {"setup"},                 # a recording engine program, 3 draws
+    "test_faults.py": {"reference"},             # a campaign of its own
+    "test_form_cli.py": {"form_folder"},         # FORM: a derivative program and IS
+    "test_lmi_kernel.py": {"setup", "solves"},   # kernel and JAX solves and steps
+    "test_lmi_track.py": {"compiled"},           # the path-following programs
+    "test_paper_cases.py": {"runs"},             # the reference loop, case by case
+    "test_refine.py": {"margin_search", "refined"},
+    "test_robust.py": {"search_folder", "rare_folder", "rare_campaign"},
+    "test_robust_resume.py": {"search_ref"},
+    "test_worst_cases.py": {"each"},
+}
+
+
 def pytest_collection_modifyitems(config, items):
-    """Under xdist (``-n``, ``--dist loadgroup``): a test without a group of its own runs
-    in its module's group, so a module's module-scoped fixtures are built once, on one
-    worker; then the long groups go first. Without xdist the order is unchanged."""
+    """Tests that ask for a :data:`SLOW_FIXTURES` fixture are marked ``slow``. Under
+    xdist (``-n``, ``--dist loadgroup``): a test without a group of its own runs in its
+    module's group, so a module's module-scoped fixtures are built once, on one worker;
+    then the long groups go first. Without xdist the order is unchanged."""
+    for item in items:
+        if SLOW_FIXTURES.get(item.path.name, set()) & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
     if "PYTEST_XDIST_WORKER" not in os.environ:  # xdist's workers collect for its scheduler
         return
     for item in items:

@@ -88,6 +88,7 @@ def test_nonempty_foreign_folder_is_refused(tmp_path):
     assert (tmp_path / "o" / "notes.txt").read_text() == "mine"
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 @pytest.mark.xdist_group("processes")
 def test_killed_campaign_resumes_without_loss_or_duplicates(campaign, tmp_path):
@@ -158,6 +159,7 @@ def test_trajectories_come_from_the_batch_their_row_came_from(campaign):
                                        rows.loc[i, f"max_abs_{s}_deg"], rtol=1e-9, atol=0)
 
 
+@pytest.mark.slow
 def test_trajectories_asked_for_after_the_campaign_are_recorded_alone(campaign, tmp_path):
     """The same command with another --trajectories on a complete folder records the new
     draws' chunks only (no row is recomputed, the table stays as it was)."""

@@ -56,6 +56,7 @@ def tiny():
     return st, setup, table, batch
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_lmi_step_implicit_tangent_equals_the_central_points_derivative(tiny):
     """One tracking step's implicit tangent (``tangent="implicit"``: the implicit function
@@ -71,10 +72,14 @@ def test_lmi_step_implicit_tangent_equals_the_central_points_derivative(tiny):
     carry = jax.vmap(lambda d: engine.init(cfg, ctl, d))(batch)
     pre = jax.jit(lambda d, c: jax.vmap(
         lambda d_, c_: engine._identify_and_compensate(cfg, ctl, d_, c_, 0))(d, c))(batch, carry)
-    big = lmi.JaxConfig(ipm=cfg.solver.ipm._replace(max_iter=60, cold_iter=60),
+    # the loop form of the small factorisations (unroll=False): the same arithmetic in
+    # a smaller program (what is tested here is the rule, not the factorisations); the
+    # unrolled form has its own tests (test_lmi_jax, test_lmi_basis) and is what the
+    # engine's programs below run
+    big = lmi.JaxConfig(ipm=cfg.solver.ipm._replace(max_iter=60, cold_iter=60, unroll=False),
                         tangent="iterations")
     central = lmi.TrackConfig(iterations=40, gap_target=1e-3, margin=cfg.track.margin,
-                              x_floor=cfg.track.x_floor, tangent="iterations")
+                              x_floor=cfg.track.x_floor, tangent="iterations", unroll=False)
     one = central._replace(iterations=1, tangent="implicit")
 
     # the channel's data are arguments, not closed over: one compile serves both channels
@@ -116,29 +121,69 @@ def jac(tiny):
     return names, vals, out, J
 
 
+# Each derivative program is built by a module fixture and its checks are split in two
+# tests: the derivative itself (finite, the right shape: the first test pays the
+# program's tracing and compile in its setup) and the finite-difference comparison (the
+# campaign's own engine program, one call or a few). Issue 30: no test of more than
+# ~2 minutes, and a failure says which half broke.
+
 @pytest.mark.timeout(1200)
-def test_closed_loop_margin_derivatives_are_finite_and_match_central_differences(tiny, jac):
+def test_closed_loop_margin_derivatives_are_finite(tiny, jac):
     """Every margin's derivative in every dispersed coefficient of mc_tiny under
-    ``tracking`` (4 draws × 3 coefficients × 10 requirements): no NaN; against central
-    differences of the engine at h = 1 % of each coefficient's range, on the entries
-    large enough to measure (|∂m/∂p|·width ≥ 1e-3): the signs agree on ≥ 90 % and the
-    median relative difference is ≤ 0.3. The engine's map is piecewise smooth with
-    small jumps (re-solve decisions, step lengths, iteration counts; docs/derivatives.md):
-    its differences do not converge as h → 0 (measured: median relative difference 15 %
-    at h = 1 % of the range, 200 % at 0.1 %), so a tighter test would measure the jumps."""
-    st, setup, table, batch = tiny
+    ``tracking`` (4 draws × 3 coefficients × 10 requirements): every draw ok, no NaN."""
     names, vals, out, J = jac
     assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 4
-    assert not np.isnan(J).any()
-    rel, same, _ = _against_differences(st, setup, batch, names, vals, J, 1e-2)
+    assert J.shape == (4, len(requirements(tiny[0])), 3) and not np.isnan(J).any()
+
+
+@pytest.mark.timeout(1200)
+def test_closed_loop_margin_derivatives_match_central_differences(tiny, jac):
+    """mc_tiny's derivatives (above) against central differences of the engine at
+    h = 1 % of each coefficient's range, on the entries large enough to measure
+    (|∂m/∂p|·width ≥ 1e-3): the signs agree on ≥ 90 % and the median relative
+    difference is ≤ 0.3. The engine's map is piecewise smooth with small jumps
+    (re-solve decisions, step lengths, iteration counts; docs/derivatives.md): its
+    differences do not converge as h → 0 (measured: median relative difference 15 % at
+    h = 1 % of the range, 200 % at 0.1 %), so a tighter test would measure the jumps.
+    The differences run in calls of the batch's size: the program of the gradients
+    campaign below."""
+    st, setup, table, batch = tiny
+    names, vals, out, J = jac
+    rel, same, _ = _against_differences(st, setup, batch, names, vals, J, 1e-2,
+                                        per_call=len(vals))
     assert len(rel) >= 10
     assert np.mean(same) >= 0.9, np.mean(same)
     assert np.median(rel) <= 0.3, np.median(rel)
 
 
-@pytest.mark.xdist_group("derivatives-central")  # its own programs: beside the module's
+@pytest.fixture(scope="module")
+def tiny_central(tiny):
+    """mc_tiny under ``resolve="central"`` (4 draws): ``(names, vals, out, J)``, in the
+    loop form of the small factorisations (as :func:`_aero`, and for the same reason)."""
+    st, _, table, batch = tiny
+    setup = settings.engine_setup(st, resolve="central", unroll=False)
+    names = G.check_differentiable(st)
+    vals = table[list(names)].to_numpy(float)
+    return (names, vals) + G.jacobian(st, setup, batch, vals, names)
+
+
+CENTRAL = pytest.mark.xdist_group("derivatives-central")  # its programs: beside the module's
+
+
+@pytest.mark.slow
+@CENTRAL
 @pytest.mark.timeout(1200)
-def test_closed_loop_derivatives_equal_differences_of_the_smooth_reference(tiny):
+def test_smooth_reference_derivatives_are_finite(tiny_central):
+    """The derivative of the smooth reference (below) on mc_tiny: every draw ok, no NaN."""
+    _, _, out, J = tiny_central
+    assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 4
+    assert not np.isnan(J).any()
+
+
+@pytest.mark.slow
+@CENTRAL
+@pytest.mark.timeout(1200)
+def test_closed_loop_derivatives_equal_differences_of_the_smooth_reference(tiny, tiny_central):
     """The issue's 1e-3, on the map whose derivative the implicit rule is: mc_tiny under
     ``resolve="central"`` (every LMI step a cold solve moved to the central point of the
     tracking target, a function of the step's data alone: ``engine._central_batch``),
@@ -152,13 +197,8 @@ def test_closed_loop_derivatives_equal_differences_of_the_smooth_reference(tiny)
     difference grows as 1/h (2.6e-4, 9.6e-4, 2.7e-3, 8.8e-3 at 3e-5, 1e-5, 3e-6, 1e-6:
     rounding), the entries beyond 1e-3 all in draws whose certificates change."""
     st, _, table, batch = tiny
-    setup = settings.engine_setup(st, resolve="central")
-    names = G.check_differentiable(st)
-    vals = table[list(names)].to_numpy(float)
-    out, J = G.jacobian(st, setup, batch, vals, names)
-    assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 4
-    assert not np.isnan(J).any()
-    rec = settings.engine_setup(st, resolve="central", record=True)
+    names, vals, _, J = tiny_central
+    rec = settings.engine_setup(st, resolve="central", record=True, unroll=False)
     rel, _, kept = _against_differences(st, rec, batch, names, vals, J, 3e-5,
                                         certificates=True)
     assert len(rel) >= 20 and np.sum(kept) >= 10, (len(rel), np.sum(kept))
@@ -175,36 +215,81 @@ def _aero_short():
                    .replace("settle_s = 5.0", "settle_s = 1.0"))
 
 
-@pytest.mark.xdist_group("derivatives-aero")  # its own program: beside the module's
-@pytest.mark.timeout(1200)
-def test_aero_uniform_shortened_derivatives_match_central_differences():
-    """aero_uniform's case 4 shortened (2 draws × 10 coefficients × 10 requirements, 2 s):
-    no NaN, and against central differences at h = 1 % of each range on the entries
-    large enough to measure: the signs agree on ≥ 90 % and the median relative
-    difference is ≤ 0.1. Measured (the step sweep, docs/derivatives.md): median 0.023 at
-    h = 1 %, 0.024 at 0.3 %, 0.034 at 0.1 %, 0.087 at 0.01 % (the differences grow as the
-    step shrinks: the map's jumps), signs 97-100 %; the issue's 1e-3 is not reached on
-    this map (docs/derivatives.md says why)."""
+def _aero(resolve):
+    """aero_uniform shortened (2 draws, every one of its 10 coefficients) under
+    ``resolve``: ``(st, setup, batch, names, vals, out, J)``. The loop form of the
+    small factorisations (``unroll=False``): what these tests check is that ``jax.jvp``
+    of a map equals the differences of the same map, which does not depend on the
+    factorisations' form, and its derivative program compiles in ~0.6 of the time
+    (issue 30; the shipped, unrolled program is mc_tiny's ``jac`` and the gradients
+    campaign's)."""
     st = _aero_short()
-    setup = settings.engine_setup(st)
+    setup = settings.engine_setup(st, resolve=resolve, unroll=False)
     table = D.sample(st, range(2))
     batch = D.engine_draws(st, table, seed=st.campaign.seed)
     names = G.check_differentiable(st)
-    assert len(names) == 10
     vals = table[list(names)].to_numpy(float)
-    out, J = G.jacobian(st, setup, batch, vals, names)
+    return (st, setup, batch, names, vals) + G.jacobian(st, setup, batch, vals, names)
+
+
+@pytest.fixture(scope="module")
+def aero_tracking():
+    return _aero("tracking")
+
+
+@pytest.fixture(scope="module")
+def aero_central():
+    return _aero("central")
+
+
+AERO = pytest.mark.xdist_group("derivatives-aero")  # its programs: beside the module's
+AERO_CENTRAL = pytest.mark.xdist_group("derivatives-aero-central")
+
+
+@pytest.mark.slow
+@AERO
+@pytest.mark.timeout(1200)
+def test_aero_uniform_shortened_derivatives_are_finite(aero_tracking):
+    """aero_uniform's case 4 shortened (2 draws × 10 coefficients × 10 requirements, 2 s,
+    ``tracking``): every draw ok, the (draws, requirements, coefficients) shape, no NaN."""
+    st, _, _, names, _, out, J = aero_tracking
+    assert len(names) == 10
     assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 2
-    reqs = requirements(st)
-    assert J.shape == (2, len(reqs), 10) and not np.isnan(J).any()
+    assert J.shape == (2, len(requirements(st)), 10) and not np.isnan(J).any()
+
+
+@pytest.mark.slow
+@AERO
+@pytest.mark.timeout(1200)
+def test_aero_uniform_shortened_derivatives_match_central_differences(aero_tracking):
+    """The derivatives above against central differences at h = 1 % of each range on
+    the entries large enough to measure: the signs agree on ≥ 90 % and the median
+    relative difference is ≤ 0.1. Measured (the step sweep, docs/derivatives.md):
+    median 0.023 at h = 1 %, 0.024 at 0.3 %, 0.034 at 0.1 %, 0.087 at 0.01 % (the
+    differences grow as the step shrinks: the map's jumps), signs 97-100 %; the issue's
+    1e-3 is not reached on this map (docs/derivatives.md says why)."""
+    st, setup, batch, names, vals, _, J = aero_tracking
     rel, same, _ = _against_differences(st, setup, batch, names, vals, J, 1e-2)
     assert len(rel) >= 20
     assert np.mean(same) >= 0.9, np.mean(same)
     assert np.median(rel) <= 0.1, np.median(rel)
 
 
-@pytest.mark.xdist_group("derivatives-aero-central")
+@pytest.mark.slow
+@AERO_CENTRAL
 @pytest.mark.timeout(1200)
-def test_aero_uniform_shortened_derivatives_equal_differences_of_the_smooth_reference():
+def test_aero_uniform_shortened_smooth_reference_derivatives_are_finite(aero_central):
+    """The smooth reference's derivatives on aero_uniform shortened: ok, no NaN."""
+    _, _, _, _, _, out, J = aero_central
+    assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 2
+    assert not np.isnan(J).any()
+
+
+@pytest.mark.slow
+@AERO_CENTRAL
+@pytest.mark.timeout(1200)
+def test_aero_uniform_shortened_derivatives_equal_differences_of_the_smooth_reference(
+        aero_central):
     """The issue's 1e-3 on aero_uniform's case 4 shortened (2 draws × 10 coefficients ×
     10 requirements, 2 s), on the map whose derivative the implicit rule is
     (``resolve="central"``, as above): ``jax.jvp`` against central differences at
@@ -212,52 +297,69 @@ def test_aero_uniform_shortened_derivatives_equal_differences_of_the_smooth_refe
     (docs/derivatives.md): median 1.4e-7 at h = 1e-4 (53 % within 1e-3: certificates
     change within the step), 2.2e-8 at 1e-5 (84 %), 1.2e-7 at 1e-6 with every entry
     within 6.5e-5."""
-    st = _aero_short()
-    setup = settings.engine_setup(st, resolve="central")
-    table = D.sample(st, range(2))
-    batch = D.engine_draws(st, table, seed=st.campaign.seed)
-    names = G.check_differentiable(st)
-    vals = table[list(names)].to_numpy(float)
-    out, J = G.jacobian(st, setup, batch, vals, names)
-    assert np.asarray(out.status).tolist() == [engine.DRAW_OK] * 2
-    assert not np.isnan(J).any()
+    st, setup, batch, names, vals, _, J = aero_central
     rel, same, _ = _against_differences(st, setup, batch, names, vals, J, 1e-6)
     assert len(rel) >= 20
     assert np.all(same)
     assert np.max(rel) <= 1e-3, np.sort(rel)[-5:]
 
 
-def _against_differences(st, setup, batch, names, vals, J, frac, certificates=False):
+def _against_differences(st, setup, batch, names, vals, J, frac, certificates=False,
+                         per_call=None):
     """Relative differences and sign agreements of ``J`` against central differences of
     the engine at h = ``frac`` × each range width, on the entries with
     |∂m/∂p|·width ≥ 1e-3: ``(rel, same, kept)``. ``certificates`` (``setup`` recording
     trajectories): ``kept`` says whether each entry's draw has the same certificates at
-    p ± h as at p (else None)."""
+    p ± h as at p (else None).
+
+    The 2d perturbed batches run through the campaign's own program
+    (``engine.run_jit``, the values set outside it: a campaign of the same study and
+    batch size shares it, as this module's gradients campaign does), ``per_call``
+    draws a call (default: all 2d·B in one call, one program of that batch size; B:
+    the batch's own size, so the program is the campaign's), not a program of this
+    test's own (issue 30)."""
     reqs = requirements(st)
     src = tuple(G._metric_source(r.column) for r in reqs)
     bounds = np.array([r.bound for r in reqs])
-
-    def outcome(b, v):
-        o = engine.run(setup.config, setup.controls, G.with_values(b, names, v))
-        return G._select(o.metrics, src), (o.trajectory["certified"] if certificates else 0)
-
-    run = jax.jit(outcome)
-    cert0 = np.asarray(run(batch, vals)[1]) if certificates else None
+    B, d = vals.shape
+    widths = np.array([getattr(st.dispersions, n).hi - getattr(st.dispersions, n).lo
+                       for n in names])
+    # rows: the 2d perturbed copies of the batch (+h then −h per coefficient), then p
+    # itself when the certificates at p are needed
+    sets = []
+    for j in range(d):
+        for sign in (1.0, -1.0):
+            v = vals.copy()
+            v[:, j] += sign * frac * widths[j]
+            sets.append(v)
+    if certificates:
+        sets.append(vals)
+    tile = lambda x: jnp.concatenate([x] * len(sets))  # noqa: E731
+    big_batch = G.with_values(jax.tree_util.tree_map(tile, batch), names,
+                              jnp.asarray(np.concatenate(sets)))
+    n = len(sets) * B
+    per_call = n if per_call is None else per_call
+    assert n % per_call == 0, (n, per_call)
+    metrics, certs = [], []
+    for k in range(0, n, per_call):
+        part = jax.tree_util.tree_map(lambda x: x[k:k + per_call], big_batch)
+        o = engine.run_jit(setup.config, setup.controls, part)
+        metrics.append(np.asarray(G._select(o.metrics, src)))
+        if certificates:
+            certs.append(np.asarray(o.trajectory["certified"]))  # (steps, draws, channels)
+    m = np.concatenate(metrics).reshape(len(sets), B, len(reqs))
+    cert = (np.concatenate(certs, axis=1).reshape(certs[0].shape[0], len(sets), B, -1)
+            if certificates else None)
     rel, same, kept = [], [], []
-    for j, n in enumerate(names):
-        d = getattr(st.dispersions, n)
-        w = d.hi - d.lo
-        h = frac * w
-        vp, vm = vals.copy(), vals.copy()
-        vp[:, j] += h
-        vm[:, j] -= h
-        (mp, cp), (mm, cm) = run(batch, vp), run(batch, vm)
-        fd = -(np.asarray(mp) - np.asarray(mm)) / (2 * h) / bounds
-        big = np.abs(J[:, :, j]) * w >= 1e-3
+    for j in range(d):
+        h = frac * widths[j]
+        fd = -(m[2 * j] - m[2 * j + 1]) / (2 * h) / bounds
+        big = np.abs(J[:, :, j]) * widths[j] >= 1e-3
         rel += (np.abs(fd - J[:, :, j])[big] / np.abs(J[:, :, j])[big]).tolist()
         same += (np.sign(fd) == np.sign(J[:, :, j]))[big].tolist()
-        if certificates:  # (steps, draws, channels) → per draw
-            steady = np.all((np.asarray(cp) == cert0) & (np.asarray(cm) == cert0), axis=(0, 2))
+        if certificates:  # per draw: the same certificates at p ± h as at p
+            steady = np.all((cert[:, 2 * j] == cert[:, -1]) & (cert[:, 2 * j + 1] == cert[:, -1]),
+                            axis=(0, 2))
             kept += np.broadcast_to(steady[:, None], big.shape)[big].tolist()
     return np.array(rel), np.array(same), (np.array(kept, bool) if certificates else None)
 

@@ -53,6 +53,7 @@ def _chunks_record(out: Path) -> list[dict]:
     return json.loads((out / "manifest.json").read_text())["runs"][-1]["chunks"]
 
 
+@pytest.mark.slow
 def test_two_workers_give_the_in_process_rows(tiny_campaign, tmp_path, capsys, cache):
     """The rows of --workers 2 are the in-process rows, bitwise; the workers compile into
     the --compile-cache folder (cold here: the module's folder starts empty); and the
@@ -75,6 +76,7 @@ def test_two_workers_give_the_in_process_rows(tiny_campaign, tmp_path, capsys, c
     assert any(cache.iterdir()), "the workers wrote no compiled program to the cache"
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_task_costs_only_its_task(tiny_campaign, tmp_path):
     """Library use with the caller's Client; one worker SIGKILLed while it runs a chunk
     (cold: it is compiling), the nanny restarts it, the scheduler reruns the task."""
@@ -120,6 +122,7 @@ def test_a_worker_killed_mid_task_costs_only_its_task(tiny_campaign, tmp_path):
         cluster.close()
 
 
+@pytest.mark.slow
 def test_a_task_that_kills_every_worker_is_lost_and_the_campaign_resumes(tiny_campaign,
                                                                         tmp_path, env, cache):
     """The path "task lost after the retries → exit 1, resumable": a worker preload makes
@@ -223,6 +226,7 @@ def _wait_for_chunk(out: Path, proc, timeout=600):
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_interrupted_on_workers_resumed_in_process_and_back(tiny_campaign, tmp_path, env,
                                                             cache):
     """Ctrl-C a --workers 2 campaign after its first chunk: exit 130, its worker
@@ -283,6 +287,7 @@ def _scheduler_and_worker(tmp_path: Path, env: dict, *worker_args: str):
                 p.wait(timeout=60)
 
 
+@pytest.mark.slow
 def test_an_existing_scheduler_and_worker(tiny_campaign, tmp_path, env, cache):
     """``dask scheduler`` and ``dask worker`` started as processes on 127.0.0.1."""
     _, full = tiny_campaign
@@ -303,6 +308,7 @@ def test_an_existing_scheduler_and_worker(tiny_campaign, tmp_path, env, cache):
         _same_rows(out2, full)
 
 
+@pytest.mark.slow
 def test_workers_running_another_version_are_named(tmp_path, env):
     """A worker whose hmc_jax reports another version (a --preload changes it) is
     detected and named before any chunk runs; nothing is written."""

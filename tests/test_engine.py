@@ -23,6 +23,19 @@ from hmc_jax.campaign.records import outcome_rows
 TINY = Path(__file__).parent / "data" / "mc_tiny.toml"
 
 
+def test_one_study_structure_is_one_program_key():
+    """The fast tier's test of this module (no compile): the engine's static
+    configuration is the compile key, so two loads of one study give equal, hashable
+    configurations (one program), and what the engine compiles anew for differs:
+    the LMI policy, recording, the number of steps."""
+    a = assemble.engine_config(study.load(TINY), resolve="tracking")
+    b = assemble.engine_config(study.load(TINY), resolve="tracking")
+    assert a == b and hash(a) == hash(b)
+    assert a != assemble.engine_config(study.load(TINY), resolve="every_step")
+    assert a != assemble.engine_config(study.load(TINY), resolve="tracking", record=True)
+    assert a.n_steps == 150 and a.channels == ("alpha", "beta", "phi")
+
+
 @pytest.fixture(scope="module")
 def setup():
     st = study.load(TINY)

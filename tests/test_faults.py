@@ -106,6 +106,7 @@ def test_kill_in_the_first_seconds_leaves_a_resumable_folder(env, reference, tmp
     _assert_complete_and_identical(out, reference)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_interrupt_during_the_first_compile(env, tmp_path, sig, code):
     """Before: Ctrl-C printed a KeyboardInterrupt traceback and, during the first

@@ -334,6 +334,7 @@ def _run_property(example):
             _check_complete(out)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_run_accepts_with_complete_outputs_or_refuses_writing_nothing():
     """``hmc-jax run``: exit 0 and a complete folder, or exit 2, one error line, nothing

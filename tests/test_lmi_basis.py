@@ -164,6 +164,7 @@ def test_cholesky_ok_is_the_pivot_test(k):
             assert unrolled[i] == (np.linalg.eigvalsh(F[i]).min() > 0)
 
 
+@pytest.mark.slow
 def test_schur_complement_is_the_hkm_definition_also_for_a_singular_dual():
     rng = np.random.default_rng(19)
     n, N = 5, 11

@@ -20,29 +20,28 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hmc_jax.lmi import _jax_api as api, _jax_ipm as ipm, _jax_track as trk, _kernel
+from hmc_jax.lmi import _jax_api as api, _jax_track as trk, _kernel
 from test_lmi_jax import _numpy_min_eig, paper_instances
-from test_lmi_track import N, SOLVER, TRACK, _converged, _prob
+from test_lmi_track import N, SOLVER, TRACK, _converged, _prob, jitted
 
-pytestmark = pytest.mark.skipif(not _kernel.available(),
-                                reason=f"no CPU kernel: {_kernel.unavailable_reason()}")
+# one xdist group with tests/test_lmi_track.py: the same solve (and, with the kernel
+# chosen by "auto", the same step) compiled once for both modules, not on two workers
+# at the same time
+pytestmark = [pytest.mark.skipif(not _kernel.available(),
+                                 reason=f"no CPU kernel: {_kernel.unavailable_reason()}"),
+              pytest.mark.xdist_group("lmi-track")]
 
 JAX = TRACK._replace(kernel="jax")
 FFI = TRACK._replace(kernel="ffi")
 
 
 def _fns(cfg):
-    start = jax.jit(jax.vmap(lambda A, B, x, u, y, w: trk.from_warm(_prob(A, B, x, u, y), w,
-                                                                    cfg)))
-    step = jax.jit(jax.vmap(lambda A, B, x, u, y, t: trk.step(_prob(A, B, x, u, y), t, cfg)))
-    return start, step
+    return jitted("start", cfg), jitted("step", cfg)
 
 
 @pytest.fixture(scope="module")
 def setup():
-    solve = jax.jit(jax.vmap(lambda A, B, x, u, y, w: api.solve(_prob(A, B, x, u, y), w,
-                                                                SOLVER)))
-    inst, args, res, W1 = _converged(solve)
+    inst, args, res, W1 = _converged(jitted("solve", SOLVER))
     return inst, args, W1, {"jax": _fns(JAX), "ffi": _fns(FFI)}
 
 
@@ -116,8 +115,8 @@ def test_kernel_several_iterations_match(setup):
     cj, cf = JAX._replace(iterations=4), FFI._replace(iterations=4)
     Tj = fns["jax"][0](*args, W1)
     a = tuple(jnp.asarray(v) for v in (A, B, x * 0.97, umax, ymax))
-    rj, _ = jax.jit(jax.vmap(lambda *p: trk.step(_prob(*p[:5]), p[5], cj)))(*a, Tj)
-    rf, _ = jax.jit(jax.vmap(lambda *p: trk.step(_prob(*p[:5]), p[5], cf)))(*a, Tj)
+    rj, _ = jitted("step", cj)(*a, Tj)
+    rf, _ = jitted("step", cf)(*a, Tj)
     _same_decisions(rj, rf)
     assert _rel(rf.K, rj.K) < 1e-7 and _rel(rf.a, rj.a) < 1e-9
 
@@ -224,8 +223,8 @@ def test_a_failed_build_leaves_nothing_behind(tmp_path, monkeypatch):
 
 
 def _solver(kernel, **kw):
-    cfg = api.JaxConfig(ipm=SOLVER.ipm._replace(kernel=kernel, **kw), tangent="iterations")
-    return jax.jit(jax.vmap(lambda A, B, x, u, y, w: api.solve(_prob(A, B, x, u, y), w, cfg)))
+    return jitted("solve", api.JaxConfig(ipm=SOLVER.ipm._replace(kernel=kernel, **kw),
+                                         tangent="iterations"))
 
 
 @pytest.fixture(scope="module")
@@ -298,7 +297,10 @@ def test_kernel_solve_jvp_matches_differences(solves):
     args = [jnp.asarray(inst[k]) for k in ("A", "B", "x", "umax", "ymax")]
     w0 = api.warm_init(_prob(*(v[0] for v in args)))
     W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (24,) + v.shape), w0)
-    f = _solver("ffi")
+    # the loop form of the small factorisations (unroll=False): the rule traces the JAX
+    # loop, and its unrolled form made this the suite's largest program but one (92 s
+    # of compile, issue 30); the kernel's rule is what is tested, not the unrolling
+    f = _solver("ffi", unroll=False)
     _, W1 = f(*args, W)
     x = args[2]
     dx = jnp.asarray(np.random.default_rng(3).normal(size=np.shape(x))

@@ -11,6 +11,8 @@ Instances: the paper's per-channel problems of tests/test_lmi_jax.py.
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,14 +38,44 @@ def _prob(A, B, x, umax, ymax):
     return problem_from_arrays(A[None], B[None], x, WX, WU, **kw)
 
 
+#: one xdist group with tests/test_lmi_kernel.py, which compiles the same solve and steps:
+#: run on one worker, one after the other, they share these programs (issue 30)
+pytestmark = pytest.mark.xdist_group("lmi-track")
+
+
+@functools.lru_cache(maxsize=None)
+def jitted(kind: str, config):
+    """The module's vmapped programs, one per (kind, config) in a process: ``"solve"``
+    (``api.solve`` with a ``JaxConfig``), ``"start"`` (``trk.from_warm``) and ``"step"``
+    (``trk.step``) with a ``TrackConfig``; shared with tests/test_lmi_kernel.py."""
+    if kind == "solve":
+        return jax.jit(jax.vmap(lambda A, B, x, u, y, w: api.solve(_prob(A, B, x, u, y), w,
+                                                                   config)))
+    if kind == "start":
+        return jax.jit(jax.vmap(lambda A, B, x, u, y, w: trk.from_warm(_prob(A, B, x, u, y),
+                                                                       w, config)))
+    return jax.jit(jax.vmap(lambda A, B, x, u, y, t: trk.step(_prob(A, B, x, u, y), t,
+                                                              config)))
+
+
 @pytest.fixture(scope="module")
 def compiled():
-    solve = jax.jit(jax.vmap(lambda A, B, x, u, y, w: api.solve(_prob(A, B, x, u, y), w,
-                                                                SOLVER)))
-    start = jax.jit(jax.vmap(lambda A, B, x, u, y, w: trk.from_warm(_prob(A, B, x, u, y), w,
-                                                                    TRACK)))
-    step = jax.jit(jax.vmap(lambda A, B, x, u, y, t: trk.step(_prob(A, B, x, u, y), t, TRACK)))
-    return solve, start, step
+    return jitted("solve", SOLVER), jitted("start", TRACK), jitted("step", TRACK)
+
+
+def test_a_tangent_outside_the_allowed_is_refused_naming_the_field():
+    """The fast tier's test of this module (no compile): ``TrackConfig.tangent`` and
+    ``JaxConfig.tangent`` other than "implicit" or "iterations" are refused while
+    tracing, naming the field, the value and what is allowed."""
+    A, B, x, umax, ymax = _instances()
+    p = _prob(*(jnp.asarray(v[0]) for v in (A, B, x, umax, ymax)))
+    w = api.warm_init(p)
+    with pytest.raises(ValueError, match=r"JaxConfig.tangent = 'forward': must be one of "
+                                         r"implicit, iterations"):
+        api.solve(p, w, SOLVER._replace(tangent="forward"))
+    with pytest.raises(ValueError, match=r"TrackConfig.tangent = 'reverse': must be one of "
+                                         r"implicit, iterations"):
+        trk.step(p, trk.from_warm(p, w, TRACK), TRACK._replace(tangent="reverse"))
 
 
 def _instances():

@@ -66,6 +66,25 @@ REQUIRED = ["alpha_err_deg", "phi_err_deg", "beta_max_deg", "max_abs_de_deg", "m
             "saturated_steps", "identified"]
 
 
+def test_the_case_files_are_the_cases_the_claims_are_tested_on():
+    """The fast tier's test of this module (parsing only, no flight): every case file is
+    a valid study of 2,000 steps of 0.01 s; cases 1-3 and their variants fly the
+    characteristic plant, case 4 the nonlinear one with its three channels; the noise
+    variants have variance 0.1 deg² (the paper's), on the measurement for
+    ``case3_measurement_noise``, and ``case3_plain_ls`` identifies by plain least
+    squares where case 3 uses the gray (AGO) identifier."""
+    from hmc_jax.study import load
+    st = {n: load(STUDIES / f"{n}.toml") for n in NAMES}
+    for n, s in st.items():
+        assert (s.n_steps, s.sim.dt_s) == (2000, 0.01), n
+        assert s.sim.plant == ("nonlinear" if n == "case4" else "characteristic"), n
+    assert st["case4"].channels == ("alpha", "beta", "phi")
+    assert st["case3"].noise.variance_deg2 == st["case3_plain_ls"].noise.variance_deg2 == 0.1
+    assert st["case3_measurement_noise"].noise.target == "measurement"
+    assert (st["case3"].identifier.method, st["case3_plain_ls"].identifier.method) == (
+        "ago", "plain")
+
+
 @pytest.mark.parametrize("case", _cases(*NAMES))
 def test_outputs_written(runs, case):
     d = runs(case)

@@ -35,6 +35,7 @@ def test_mates_are_the_rows_of_one_batch():
     assert _mates(pd.DataFrame({"draw": range(3), "batch_index": range(3)}), 2, 2, 2) is None
 
 
+@pytest.mark.slow
 def test_a_tracking_campaign_replays_exactly(tmp_path):
     text = TINY.read_text().replace('resolve = "every_step"', 'resolve = "tracking"')
     assert tomllib.loads(text)["lmi"]["resolve"] == "tracking"

@@ -287,6 +287,7 @@ def test_search_folder_rows_and_worst_case(search_folder):
     assert w["margin"] < 0 < worst_base and w["margin_requirement"] == "input_de"
 
 
+@pytest.mark.slow
 def test_replay_reproduces_search_rows(search_folder, tmp_path):
     """replay reruns a row from its stored values (replay.py) at its batch size and
     position: the worst draw (manifest best) and the worst ok-status draw."""

@@ -107,6 +107,7 @@ def search_ref(env, tmp_path_factory):
     return ref
 
 
+@pytest.mark.slow
 def test_search_killed_three_times_then_resumed_is_bitwise_the_uninterrupted_run(
         env, search_ref, tmp_path):
     """mc_tiny, 8 generations of 3 and the Monte Carlo baseline: both tables equal."""
@@ -115,6 +116,7 @@ def test_search_killed_three_times_then_resumed_is_bitwise_the_uninterrupted_run
     _same_tables(out, search_ref, ("draws.parquet", "baseline.parquet"))
 
 
+@pytest.mark.slow
 def test_rare_killed_three_times_then_resumed_is_bitwise_the_uninterrupted_run(env, tmp_path):
     """rare_tiny, 100 per level, p0 0.5 (batches of 50): the rows equal."""
     ref = tmp_path / "ref"
@@ -127,6 +129,7 @@ def test_rare_killed_three_times_then_resumed_is_bitwise_the_uninterrupted_run(e
     assert a["runs"] == b["runs"] and a["probability"] == b["probability"]
 
 
+@pytest.mark.slow
 def test_ctrl_c_prints_the_resume_command_and_the_same_command_finishes(env, search_ref,
                                                                         tmp_path):
     """SIGINT once a generation is stored: exit 130, one line naming the folder, how many

@@ -76,6 +76,7 @@ def test_the_studies_are_found():
     assert any(p.name == "aero_saltelli.toml" for p in STUDIES)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", STUDIES, ids=lambda p: f"{p.parent.name}/{p.stem}")
 def test_every_study_runs_through_its_command(path, tmp_path, capsys):
     short_path, st = _shortened(path, tmp_path)
