@@ -174,8 +174,13 @@ def test_report_of_a_form_folder(form_folder, tmp_path):
     paths = write_report(form_folder, tmp_path / "report")
     md = paths["md"].read_text()
     res = json.loads((form_folder / "form.json").read_text())
-    assert f"β = {res['beta']:.4g}" in md and "p_f(FORM) = Φ(−β)" in md
-    assert "Importance sampling at the design point: failure probability" in md
+    assert f"β = {res['beta']:.4g}" in md
+    # HL-RF stops by its line search here (measured, above): the report says β is then
+    # not a reliability index; a converged run's gives p_f(FORM) = Φ(−β)
+    assert ("p_f(FORM) = Φ(−β)" in md) if res["converged"] else (
+        "HL-RF did NOT converge" in md and "not a reliability index" in md)
+    at = "design point" if res["converged"] else "last iterate"
+    assert f"Importance sampling at the {at}: failure probability" in md
     assert f"Flights used: {res['derivative_evaluations']} with derivatives" in md
     s = res["importance_sampling"]
     assert (f"the failing samples' weights have an effective size of "
