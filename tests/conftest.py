@@ -121,20 +121,6 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=rank)  # stable: each group keeps its own order
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _release_compiled_programs():
-    """After each module, JAX's in-memory caches are cleared: an xdist worker lives for
-    the whole session and otherwise keeps every program of every module it ran (the
-    derivative programs are the largest); a later module reloads what it needs from
-    the persistent cache. (2026-12-23: a worker that had run the derivative, FORM and
-    paper-case modules aborted inside XLA while serialising a search's engine program
-    into the persistent cache; bounding what one worker holds is the cheap guard.)"""
-    yield
-    import gc
-    jax.clear_caches()
-    gc.collect()
-
-
 @pytest.fixture(scope="session")
 def tiny_campaign(tmp_path_factory):
     """The 6-draw campaign of tests/data/mc_tiny.toml (chunks of 2), trajectories of
