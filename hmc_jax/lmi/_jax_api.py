@@ -277,15 +277,15 @@ def solve(problem: JaxProblem, warm: WarmStart, config: JaxConfig = JaxConfig())
     # implicit: the diagnostics (residuals, certificate eigenvalues, pivots) see no
     # tangent either: their derivatives are no one's, and tracing the JVP of the Jacobi
     # sweeps cost the derivative program more than its whole implicit rule (issue 30)
-    diag = cut((groups, data, v))
-    _, _, _, rel_p, _, rel_gap = _jax_ipm.residuals(diag[0], state, st.a_index)
+    groups_d, data_d, v_d = cut((groups, data, v))
+    _, _, _, rel_p, _, rel_gap = _jax_ipm.residuals(groups_d, state, st.a_index)
     found = rel_p <= 10.0 * ic.feas_tol  # R_p ≈ 0: F(v) = S ≻ 0
     # The certificate decision: Cholesky pivots of every LMI matrix (no margin) and of
     # Q̃ (Sylvester: exactly positive definiteness). The Jacobi eigenvalues are only
     # reported (``min_eig``); where nobody reads them (the engine) XLA drops them.
-    _, eigs = certificate_jax(st, diag[1], diag[2], ic.jacobi_sweeps)
+    _, eigs = certificate_jax(st, data_d, v_d, ic.jacobi_sweeps)
     lam = jnp.min(eigs)
-    pd = _pivots_pd(st, diag[1], diag[2])
+    pd = _pivots_pd(st, data_d, v_d)
     Qn, Yn, an, Xn = unpack(st, v)
     K, okK = spd_solve(Qn, Yn, ic.unroll)  # rows of K = Ỹ Q̃⁻¹ (Q̃ symmetric)
     finite = jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(K))
