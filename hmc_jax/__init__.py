@@ -28,7 +28,10 @@ tests/test_layers.py checks it and this map against the tree.
     form), ``_jax_linalg``, ``_jax_ipm``, ``_jax_batch``, ``_jax_api`` the JAX interior
     point · ``_jax_track`` path following across steps · ``_jax_implicit`` the
     steps' derivative by the implicit function theorem · ``_kernel`` the C++ CPU
-    kernel of both iterations through ``jax.ffi`` (built on first use)
+    kernel of both iterations through ``jax.ffi`` (built on first use; ``_kernel._builder``
+    its target, cache key and safe build, ``_kernel._watchdog`` the compiler's
+    timeout and process group) ·
+    ``kernel_path`` which of the two paths (kernel or pure JAX) a configuration runs
 - ``loops``        the two closed loops and what they share
     ``settings`` study → radian settings of both loops · ``controller`` one channel's
     step (reference) · ``reference`` the single-run loop (Python, cvxpy) ·
@@ -57,7 +60,9 @@ tests/test_layers.py checks it and this map against the tree.
     ``form`` HL-RF and importance sampling · ``derivatives`` margin gradients in the
     search and normal coordinates · ``rare_form`` ``rare --method form`` ·
     ``refine`` ``search --refine`` (L-BFGS-B)
-- ``runner``, ``cli``  the ``hmc-jax run`` writer and the command line on top
+- ``runner``, ``cli``  the ``hmc-jax run`` writer and the command line on top;
+  ``info`` what ``hmc-jax info`` says (versions, devices, the LMI kernel) and ``machine``
+  the CPU's model and widest vector instruction set
 - ``errors`` every exception · ``enums`` statuses as data under jit · ``files``
   atomic writes · ``interrupt`` Ctrl-C and SIGTERM · ``safe`` square roots,
   norms and divisions with finite derivatives where a mask drops them

@@ -10,25 +10,35 @@ on every other backend (a GPU runs the same program unchanged), and the derivati
 the kernel's ``jax.jvp`` is the JAX step's (:func:`track_iterate` is a
 ``jax.custom_jvp``).
 
-Building. ``track_newton.cc`` includes the XLA FFI headers that jaxlib ships
-(``jax.ffi.include_dir()``) and is compiled with the C++ compiler on ``PATH``
-(``$CXX`` or ``c++``) into a cache folder (``$HMC_JAX_KERNEL_CACHE``, else
-``~/.cache/hmc_jax/kernels``), once per source, jaxlib version, compiler flags and
-CPU model; one process builds while the others wait on a lock file, and the library
-is moved into place atomically, so no process ever loads a half-written one. No compiler, or a failed build:
-:func:`available` is False, with the reason in :func:`unavailable_reason`, and the
-engine runs the pure-JAX step (``TrackConfig.kernel`` / ``IPMConfig.kernel`` =
-``"auto"``) or stops with that reason (``"ffi"``).
+Building (:mod:`._builder`, which says why each step is there). ``track_newton.cc``
+includes the XLA FFI headers that jaxlib ships (``jax.ffi.include_dir()``) and is
+compiled with the C++ compiler (``$CXX``, else ``c++``, ``g++`` or ``clang++`` on
+``PATH``) for the instruction set that ``-march=native`` (or ``$HMC_JAX_KERNEL_MARCH``)
+targets, with as many doubles per vector as its registers hold (``avx512f`` 8, ``avx2``
+and ``avx`` 4, ``sse2`` and ``neon`` 2; ``$HMC_JAX_KERNEL_LANES`` overrides), into a
+cache folder (``$HMC_JAX_KERNEL_CACHE``, else ``~/.cache/hmc_jax/kernels``) under a key
+of everything that decides the binary (sources, jaxlib, compiler, flags, the CPU). One
+process builds while the others wait on a lock file; the compiler runs under a
+watchdog that kills it after ``$HMC_JAX_KERNEL_BUILD_TIMEOUT`` seconds (600) or when
+the building process dies; the library is moved into place atomically and checked
+against its checksum before every load, so no process loads a half-written or damaged
+one. The compiler's output is kept in ``track_newton-<key>.log``; a failed build is
+recorded in ``track_newton-<key>.failed`` and not tried again until the key changes or
+:func:`build` is forced (``hmc-jax info --build-kernel``).
+
+Falling back. No compiler, a failed build, an unwritable cache folder, a bad setting,
+or ``HMC_JAX_NO_KERNEL`` set: :func:`available` is False, with the reason in
+:func:`unavailable_reason` (and :func:`status`), and the engine runs the pure-JAX step
+(``TrackConfig.kernel`` / ``IPMConfig.kernel`` = ``"auto"``; a one-line notice on
+stderr, once per process, whatever the reason) or stops with
+that reason (``"ffi"``). Nothing here raises for a missing kernel except
+:func:`require` and ``use("ffi", …)``.
 """
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import platform
-import shutil
-import subprocess
-import tempfile
+import sys
 from functools import lru_cache
 from pathlib import Path
 
@@ -36,82 +46,53 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-try:  # POSIX: builds serialised by a lock file
-    import fcntl
-except ImportError:  # elsewhere each process builds (the atomic move still holds)
-    fcntl = None
+from . import _builder
+from ._builder import BuildError
 
-_SOURCE = Path(__file__).with_name("track_newton.cc")
 TARGET = "hmc_track_newton"
 IPM_TARGET = "hmc_ipm_run"
-_FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC", "-w")
+NOTICE = ("hmc_jax: the CPU LMI kernel is not in use ({reason}); the LMI iteration runs "
+          "in pure JAX, about 3-5x slower on a CPU (hmc-jax info says more)")
 
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("model name", "flags")):
-                return line
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _cache_dir() -> Path:
-    env = os.environ.get("HMC_JAX_KERNEL_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "hmc_jax" / "kernels"
+_LIBRARY = None  # the loaded library (its FFI targets are registered once per process)
+_TARGET = None  # the build _load used
+_NOTICED = False  # the fallback notice was printed
 
 
 def _library_path() -> Path:
-    import jaxlib
-
-    key = hashlib.sha256()
-    for part in (_SOURCE.read_bytes(), _SOURCE.with_suffix(".h").read_bytes(), jaxlib.__version__.encode(), " ".join(_FLAGS).encode(),
-                 _cpu_model().encode(), platform.machine().encode()):
-        key.update(part)
-        key.update(b"\0")
-    return _cache_dir() / f"track_newton-{key.hexdigest()[:16]}.so"
+    """Where the current environment's library is (or will be) cached."""
+    return _builder.target().library
 
 
 def _build(out: Path) -> None:
-    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
-    if not cxx:
-        raise RuntimeError("no C++ compiler on PATH (set CXX)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-    os.close(fd)
-    try:
-        cmd = [cxx, *_FLAGS, "-I", jax.ffi.include_dir(), str(_SOURCE), "-o", tmp]
-        done = subprocess.run(cmd, capture_output=True, text=True)
-        if done.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
-        os.replace(tmp, out)  # atomic: another process sees the old or the new file
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    """Compile the kernel for the current environment into ``out`` (RuntimeError with
+    the compiler's message if it fails; nothing is left in ``out``'s folder)."""
+    _builder.compile_to(_builder.target(), out)
+
+
+def _register(path: Path) -> None:
+    global _LIBRARY
+    if _LIBRARY is not None:  # a second registration of a target name is an error
+        return
+    lib = ctypes.cdll.LoadLibrary(str(path))
+    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.HmcTrackNewton),
+                                platform="cpu")
+    jax.ffi.register_ffi_target(IPM_TARGET, jax.ffi.pycapsule(lib.HmcIpmRun),
+                                platform="cpu")
+    _LIBRARY = lib
 
 
 @lru_cache(maxsize=1)
 def _load() -> str | None:
-    """Build (if needed), load and register the kernel; the reason if it cannot be."""
+    """Build (if needed), verify, load and register the kernel; the reason if it cannot be."""
+    global _TARGET
     if os.environ.get("HMC_JAX_NO_KERNEL"):
         return "HMC_JAX_NO_KERNEL is set"
     try:
-        path = _library_path()
-        if not path.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            # one build at a time (pytest-xdist workers, Dask workers on one host): the
-            # others wait on the lock and then find the library
-            with open(path.with_suffix(".lock"), "w") as lock:
-                if fcntl is not None:
-                    fcntl.flock(lock, fcntl.LOCK_EX)
-                if not path.exists():
-                    _build(path)
-        lib = ctypes.cdll.LoadLibrary(str(path))
-        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.HmcTrackNewton),
-                                    platform="cpu")
-        jax.ffi.register_ffi_target(IPM_TARGET, jax.ffi.pycapsule(lib.HmcIpmRun),
-                                    platform="cpu")
+        _TARGET = _builder.target()
+        _register(_builder.ensure(_TARGET))
+    except BuildError as exc:  # its message is the reason
+        return str(exc)
     except Exception as exc:  # any failure means: run the pure-JAX step
         return f"{type(exc).__name__}: {exc}"
     return None
@@ -125,6 +106,23 @@ def available() -> bool:
 def unavailable_reason() -> str | None:
     """Why :func:`available` is False (None when it is True)."""
     return _load()
+
+
+def build(force: bool = False) -> dict:
+    """Build the kernel now, for the current environment, and return :func:`status`.
+    ``force``: also after a recorded failed build, and replacing a cached library (the
+    record, the library and its checksum are removed first). A process that had the
+    kernel registered already keeps running the library it loaded."""
+    global _TARGET
+    _load.cache_clear()
+    _builder.clear_caches()
+    if force:
+        _TARGET = _builder.target()
+        try:
+            _builder.ensure(_TARGET, force=True)
+        except Exception:  # noqa: BLE001  (status() gives the reason: the record)
+            pass
+    return status()
 
 
 # ------------------------------------------------------------------------------ layout
@@ -181,10 +179,58 @@ def use(kernel: str, field: str) -> bool:
             raise RuntimeError(f"{field} = 'ffi' but the CPU kernel is not available: "
                                f"{unavailable_reason()}")
         return True
-    return jax.default_backend() == "cpu" and available()
+    if jax.default_backend() != "cpu":
+        return False
+    if not available():
+        _notice(unavailable_reason())
+        return False
+    return True
+
+
+def _notice(reason: str) -> None:
+    """One line on stderr, once per process, when ``"auto"`` falls back on a CPU
+    (``HMC_JAX_NO_KERNEL`` included: a variable left set in a shell is a slowdown too):
+    a silent 3-5x slowdown is the failure a user cannot see. Printed, not
+    ``warnings.warn``: warning filters hide it."""
+    global _NOTICED
+    if _NOTICED:
+        return
+    _NOTICED = True
+    print(NOTICE.format(reason=" ".join(str(reason).split())), file=sys.stderr, flush=True)
 
 
 def require() -> None:
     """Build and register the kernel before a call is traced (or say why it cannot)."""
     if not available():
         raise RuntimeError(f"the CPU kernel is not available: {unavailable_reason()}")
+
+
+def status() -> dict:
+    """Which LMI path a CPU process runs and why (builds the kernel on first call).
+
+    ``path`` "ffi" when the C++ kernel is built and registered, else "jax" with
+    ``reason`` (str, else None); ``lanes`` (int) the doubles per vector of the build and
+    ``isa`` the widest instruction set it targets ("avx512f", "avx2", "avx", "sse2",
+    "neon", "generic"), both None when no compiler could be asked (or the lanes setting
+    is invalid); ``library`` the cached shared object, ``key`` its cache key, ``cache``
+    the folder; ``compiler`` the compiler's path as found ("" when none),
+    ``compiler_version`` its ``--version`` line, ``flags`` the compiler flags (list, the
+    ``-march``/``-m`` ones also as ``march``); ``build_log`` the compiler's command and
+    output of the last build of this key, ``failed_record`` the record of a failed build
+    (the paths, None when there is no such file)."""
+    reason = _load()
+    try:
+        t = _TARGET if _TARGET is not None else _builder.target()
+    except Exception as exc:  # noqa: BLE001  (no target: the reason says why)
+        return {"path": "jax" if reason else "ffi", "reason": reason or repr(exc),
+                "lanes": None, "isa": None, "library": None, "key": None,
+                "cache": str(_builder.cache_dir()), "compiler": "", "flags": [],
+                "compiler_version": None, "march": [], "build_log": None,
+                "failed_record": None}
+    log, failed = t.file(".log"), t.file(".failed")
+    return {"path": "jax" if reason else "ffi", "reason": reason,
+            "lanes": t.lanes, "isa": t.isa, "library": str(t.library), "key": t.key,
+            "cache": str(t.cache), "compiler": " ".join(t.compiler),
+            "flags": list(t.flags), "compiler_version": t.compiler_version,
+            "march": list(t.march), "build_log": str(log) if log.exists() else None,
+            "failed_record": str(failed) if failed.exists() else None}

@@ -20,13 +20,25 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <utility>
 #include <vector>
 
 namespace hmc_track {
 
-constexpr int kLanes = 8;
+#ifndef HMC_KERNEL_LANES
+#error "HMC_KERNEL_LANES (doubles per vector) is set by the build (hmc_jax.lmi._kernel)"
+#endif
+constexpr int kLanes = HMC_KERNEL_LANES;
 typedef double V __attribute__((vector_size(8 * kLanes)));
 typedef int64_t VM __attribute__((vector_size(8 * kLanes)));  // lane mask: 0 or −1
+
+// HMC_KERNEL_PROFILE (a build for `perf`, not the cache's): the large functions kept
+// out of line so that a profile names them; otherwise inlined as usual.
+#ifdef HMC_KERNEL_PROFILE
+#define HMC_FN inline __attribute__((noinline))
+#else
+#define HMC_FN inline
+#endif
 
 constexpr int kMaxK = 16;  // largest LMI block
 constexpr int kMaxN = 32;  // longest decision vector
@@ -62,7 +74,7 @@ inline VM finite(V x) { return (x == x) & (vabs(x) <= splat(1.79769313486231570e
 // Right-looking Cholesky F = L Lᵀ as _jax_linalg._cholesky_unrolled: a pivot that is
 // not > 0 is divided by sqrt(1) (L stays finite); ok = every L_jj > 0. Only the lower
 // triangle of the trailing matrix is updated and read.
-inline VM cholesky(const V* F, V* L, int k) {
+HMC_FN VM cholesky(const V* F, V* L, int k) {
   V A[kMaxK * kMaxK];
   std::memcpy(A, F, sizeof(V) * k * k);
   VM ok = VM{} - 1;
@@ -82,7 +94,7 @@ inline VM cholesky(const V* F, V* L, int k) {
 }
 
 // L⁻¹ of lower-triangular L by forward substitution, row by row (_tril_inverse_unrolled).
-inline void tril_inverse(const V* L, V* X, int k) {
+HMC_FN void tril_inverse(const V* L, V* X, int k) {
   for (int i = 0; i < k; ++i) {
     V r[kMaxK];
     for (int c = 0; c < k; ++c) r[c] = splat(c == i ? 1.0 : 0.0);
@@ -96,7 +108,7 @@ inline void tril_inverse(const V* L, V* X, int k) {
 }
 
 // Lanes where every pivot of symmetric F is > 0 (_is_pd_unrolled: no square roots).
-inline VM is_pd(const V* F, int k) {
+HMC_FN VM is_pd(const V* F, int k) {
   V A[kMaxK * kMaxK];
   std::memcpy(A, F, sizeof(V) * k * k);
   VM ok = VM{} - 1;
@@ -114,7 +126,7 @@ inline VM is_pd(const V* F, int k) {
 }
 
 // C = A B (k×k).
-inline void matmul(const V* A, const V* B, V* C, int k) {
+HMC_FN void matmul(const V* A, const V* B, V* C, int k) {
   for (int i = 0; i < k; ++i) {
     V row[kMaxK];
     for (int c = 0; c < k; ++c) row[c] = splat(0.0);
@@ -126,8 +138,22 @@ inline void matmul(const V* A, const V* B, V* C, int k) {
   }
 }
 
+// C = A B (k×k) for lower-triangular A: the dense product without its terms 0 · B
+// (bit for bit the same for finite B, as in `schur`).
+HMC_FN void matmul_lower(const V* A, const V* B, V* C, int k) {
+  for (int i = 0; i < k; ++i) {
+    V row[kMaxK];
+    for (int c = 0; c < k; ++c) row[c] = splat(0.0);
+    for (int l = 0; l <= i; ++l) {
+      const V a = A[i * k + l];
+      for (int c = 0; c < k; ++c) row[c] += a * B[l * k + c];
+    }
+    std::memcpy(C + i * k, row, sizeof(V) * k);
+  }
+}
+
 // C = Aᵀ A for lower-triangular A (S⁻¹ = L⁻ᵀ L⁻¹).
-inline void gram_lower(const V* A, V* C, int k) {
+HMC_FN void gram_lower(const V* A, V* C, int k) {
   for (int i = 0; i < k; ++i)
     for (int c = i; c < k; ++c) {
       V s = splat(0.0);
@@ -159,13 +185,13 @@ struct Settings {
 // The step length of _jax_ipm._max_step, per lane: min(1, frac·α*), α* the largest
 // α ≤ 1/frac (bisected in log scale from the Frobenius bound) with X + αΔX ≻ 0 on
 // every block. D: work space (T).
-inline V max_step(const Layout& lay, const V* Li, const V* dX, double frac, int bisect,
+HMC_FN V max_step(const Layout& lay, const V* Li, const V* dX, double frac, int bisect,
                   V* D) {
   V nrm2 = splat(0.0);
   for (size_t b = 0; b < lay.k.size(); ++b) {
     const int k = lay.k[b], o = lay.off[b];
     V tmp[kMaxK * kMaxK];
-    matmul(Li + o, dX + o, tmp, k);  // L⁻¹ ΔX
+    matmul_lower(Li + o, dX + o, tmp, k);  // L⁻¹ ΔX
     for (int i = 0; i < k; ++i)      // (L⁻¹ ΔX) L⁻ᵀ
       for (int j = 0; j < k; ++j) {
         V s = splat(0.0);
@@ -214,12 +240,25 @@ struct Work {
   std::vector<V> F, Rp, LS, LiS, Sinv, LZ, LiZ, U, W, dS, dZ, D, tmp, tmp2, fz, Dm, SD;
   std::vector<Entry> nz;   // the basis' nonzeros, by block then j (Pattern::nz)
   std::vector<char> zero;  // (N × blocks): F_j structurally zero on block b
+  // (N × blocks): the columns c of U_j = L⁻¹F_j that can be nonzero on block b, in
+  // increasing order, each with its first row that can be (U_j[a, c] ≠ 0 only for
+  // a ≥ r0): `schur` skips the structural zeros of U_j (issue 31's profile: the dense
+  // U_j Z products were a third of a solve)
+  std::vector<std::vector<std::pair<int, int>>> cols;
   // the pattern is the call's: copied in once per range of instances, not per lane group
   Work(const Layout& lay, const std::vector<Entry>& entries, const std::vector<char>& zeros)
       : F(lay.T), Rp(lay.T), LS(lay.T), LiS(lay.T), Sinv(lay.T), LZ(lay.T), LiZ(lay.T),
         U(lay.N * kMaxK * kMaxK), W(lay.N * kMaxK * kMaxK), dS(lay.T), dZ(lay.T), D(lay.T),
         tmp(lay.T), tmp2(lay.T), fz(entries.size()), Dm(lay.T), SD(lay.T), nz(entries),
-        zero(zeros) {}
+        zero(zeros), cols(zeros.size()) {
+    const int nb = static_cast<int>(lay.k.size());
+    for (const Entry& q : entries) {
+      auto& cj = cols[q.j * nb + q.b];
+      auto it = std::find_if(cj.begin(), cj.end(), [&](const auto& p) { return p.first >= q.c; });
+      if (it != cj.end() && it->first == q.c) it->second = std::min(it->second, q.r);
+      else cj.insert(it, {q.c, q.r});
+    }
+  }
 };
 
 // The basis given as its structural nonzeros: per entry e its j and flat position t
@@ -270,13 +309,13 @@ inline void gather_values(const Pattern& p, const double* vals, int64_t nnz, int
 }
 
 // F0 + Σ_j v_j F_j on every block.
-inline void evaluate(const Layout& lay, const V* F0, const Work& w, const V* v, V* F) {
+HMC_FN void evaluate(const Layout& lay, const V* F0, const Work& w, const V* v, V* F) {
   std::memcpy(F, F0, sizeof(V) * lay.T);
   for (size_t e = 0; e < w.nz.size(); ++e) F[w.nz[e].t] += v[w.nz[e].j] * w.fz[e];
 }
 
 // ∑ over blocks of tr(X Y) = Σ X[k,l] Y[l,k] (_jax_ipm._tr).
-inline V trace_prod(const Layout& lay, const V* X, const V* Y) {
+HMC_FN V trace_prod(const Layout& lay, const V* X, const V* Y) {
   V g = splat(0.0);
   for (size_t b = 0; b < lay.k.size(); ++b) {
     const int k = lay.k[b], o = lay.off[b];
@@ -287,20 +326,20 @@ inline V trace_prod(const Layout& lay, const V* X, const V* Y) {
 }
 
 // 𝒜*(X)_j = Σ_b Σ_kl F_j[k,l] X[k,l] over the basis' nonzeros (_jax_ipm._adj).
-inline void adjoint(const Layout& lay, const Work& w, const V* X, V* out) {
+HMC_FN void adjoint(const Layout& lay, const Work& w, const V* X, V* out) {
   for (int j = 0; j < lay.N; ++j) out[j] = splat(0.0);
   for (size_t q = 0; q < w.nz.size(); ++q) out[w.nz[q].j] += w.fz[q] * X[w.nz[q].t];
 }
 
 // out = 𝒜(Δv) + R (_jax_ipm._lin plus a residual).
-inline void lin_plus(const Layout& lay, const Work& w, const V* dv, const V* R, V* out) {
+HMC_FN void lin_plus(const Layout& lay, const Work& w, const V* dv, const V* R, V* out) {
   std::memcpy(out, R, sizeof(V) * lay.T);
   for (size_t q = 0; q < w.nz.size(); ++q) out[w.nz[q].t] += dv[w.nz[q].j] * w.fz[q];
 }
 
 // Per block: Cholesky factors and inverses of S (and S⁻¹ = L⁻ᵀL⁻¹) and of Z, into w.
 // Returns whether S factored; *okZ whether Z did.
-inline VM factors(const Layout& lay, const V* S, const V* Z, Work& w, VM* okZ) {
+HMC_FN VM factors(const Layout& lay, const V* S, const V* Z, Work& w, VM* okZ) {
   VM okS = VM{} - 1, oz = VM{} - 1;
   for (size_t b = 0; b < lay.k.size(); ++b) {
     const int k = lay.k[b], o = lay.off[b];
@@ -352,7 +391,7 @@ struct Schur {
 // M_jl = Σ_b ⟨L⁻¹F_j, L⁻¹F_l Z⟩ (_jax_ipm._schur; L⁻¹ of S from `factors`), upper
 // triangle mirrored (the reference symmetrises the full product: equal to rounding),
 // factored with diagonal scaling and a ridge where a pivot fails. Returns okM.
-inline VM schur(const Layout& lay, const V* Z, Work& w, Schur& sc) {
+HMC_FN VM schur(const Layout& lay, const V* Z, Work& w, Schur& sc) {
   const int N = lay.N, nb = static_cast<int>(lay.k.size());
   sc.N = N;
   V* M = sc.M;
@@ -370,16 +409,37 @@ inline VM schur(const Layout& lay, const V* Z, Work& w, Schur& sc) {
       const V f = w.fz[e];
       for (int a = q.r; a < k; ++a) Uj[a * k + q.c] += Li[a * k + q.r] * f;
     }
-    for (int j = 0; j < N; ++j)
-      if (!w.zero[j * nb + b]) matmul(w.U.data() + j * kk, Z + o, w.W.data() + j * kk, k);
+    // W_j = U_j Z and ⟨U_j, W_l⟩ over the entries of U_j that can be nonzero only, in
+    // the dense loops' order: a skipped term is a structural 0 · (finite), and adding
+    // ±0 to a sum that starts at +0 never changes it, so the result is the dense
+    // loops' bit for bit (tests/test_lmi_kernel.py compares with the JAX step)
     for (int j = 0; j < N; ++j) {
       if (w.zero[j * nb + b]) continue;
+      const auto& cj = w.cols[j * nb + b];
+      const V* Uj = w.U.data() + j * kk;
+      V* Wj = w.W.data() + j * kk;
+      for (int i = 0; i < k; ++i) {
+        V row[kMaxK];
+        for (int c = 0; c < k; ++c) row[c] = splat(0.0);
+        for (const auto& [l, r0] : cj) {
+          if (r0 > i) continue;
+          const V a = Uj[i * k + l];
+          for (int c = 0; c < k; ++c) row[c] += a * Z[o + l * k + c];
+        }
+        std::memcpy(Wj + i * k, row, sizeof(V) * k);
+      }
+    }
+    for (int j = 0; j < N; ++j) {
+      if (w.zero[j * nb + b]) continue;
+      const auto& cj = w.cols[j * nb + b];
       const V* Uj = w.U.data() + j * kk;
       for (int l = j; l < N; ++l) {
         if (w.zero[l * nb + b]) continue;
         const V* Wl = w.W.data() + l * kk;
         V s = splat(0.0);
-        for (int x = 0; x < kk; ++x) s += Uj[x] * Wl[x];
+        for (int i = 0; i < k; ++i)
+          for (const auto& [c, r0] : cj)
+            if (r0 <= i) s += Uj[i * k + c] * Wl[i * k + c];
         M[j * N + l] += s;
       }
     }
@@ -403,7 +463,7 @@ inline VM schur(const Layout& lay, const V* Z, Work& w, Schur& sc) {
 }
 
 // Per block out = P X Q (k×k products through w.tmp).
-inline void sandwich(const Layout& lay, const V* P, const V* X, const V* Q, V* out, Work& w) {
+HMC_FN void sandwich(const Layout& lay, const V* P, const V* X, const V* Q, V* out, Work& w) {
   for (size_t b = 0; b < lay.k.size(); ++b) {
     const int k = lay.k[b], o = lay.off[b];
     matmul(P + o, X + o, w.tmp.data() + o, k);
@@ -412,7 +472,7 @@ inline void sandwich(const Layout& lay, const V* P, const V* X, const V* Q, V* o
 }
 
 // One HKM Newton step towards S Z = μ_t I (_jax_track._newton). Returns the healthy lanes.
-inline VM newton(const Layout& lay, const Settings& cfg, const V* F0, V* v, V* S, V* Z,
+HMC_FN VM newton(const Layout& lay, const Settings& cfg, const V* F0, V* v, V* S, V* Z,
                  V* steps, Work& w) {
   const int N = lay.N, T = lay.T, nb = static_cast<int>(lay.k.size());
   evaluate(lay, F0, w, v, w.F.data());
@@ -469,7 +529,7 @@ struct IPMLanes {
 constexpr double kCentreFactor = 10.0;  // _jax_ipm.CENTRE_FACTOR
 
 // One predictor-corrector iteration (_jax_ipm.step) on every lane; `f0` = ‖F₀‖_F.
-inline void ipm_step(const Layout& lay, const IPMSettings& cfg, const V* F0, V f0,
+HMC_FN void ipm_step(const Layout& lay, const IPMSettings& cfg, const V* F0, V f0,
                      IPMLanes& st, Work& w) {
   const int N = lay.N, T = lay.T, nb = static_cast<int>(lay.k.size());
   const double nu = static_cast<double>(lay.nu);
@@ -571,7 +631,7 @@ inline void ipm_step(const Layout& lay, const IPMSettings& cfg, const V* F0, V f
 
 // After the iterations, at the final point: whether F_i(v) + margin·I ≻ 0 on every
 // block (Cholesky pivots: the certificate's decision), Σ tr(S Z), ‖F(v) − S‖²_F.
-inline void check(const Layout& lay, const Settings& cfg, const V* F0, const V* v,
+HMC_FN void check(const Layout& lay, const Settings& cfg, const V* F0, const V* v,
                   const V* S, const V* Z, VM* pivots, V* gap, V* rp2, Work& w) {
   evaluate(lay, F0, w, v, w.F.data());
   VM ok = VM{} - 1;
