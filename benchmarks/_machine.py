@@ -1,39 +1,40 @@
 """What a benchmark result must say about where it ran: the CPU's model and widest
 vector instruction set (a figure measured on AVX-512 is not one for AVX2), the number of
 cores, the JAX devices, and whether the LMI iteration ran in the C++ CPU kernel or in
-the pure-JAX path (``HMC_JAX_NO_KERNEL``, no compiler, a failed build)."""
+the pure-JAX path (``HMC_JAX_NO_KERNEL``, no compiler, a failed build), with the
+kernel's lanes, the instruction set it was built for and its cache key.
+
+The CPU part is :func:`hmc_jax.machine.cpu` (the same block ``hmc-jax info`` prints).
+Every benchmark that writes a JSON result puts :func:`info` under its ``"machine"`` key.
+"""
 from __future__ import annotations
 
-import os
-import platform
+import sys
 from pathlib import Path
 
-_ISA = ("avx512f", "avx2", "avx", "sse2", "asimd", "neon")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's hmc_jax
+
+from hmc_jax.machine import cpu  # noqa: E402
 
 
-def cpu() -> dict:
-    """``{"model", "isa", "cores"}`` from /proc/cpuinfo where there is one."""
-    model, flags = platform.processor() or platform.machine(), set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, val = line.partition(":")
-            key = key.strip()
-            if key == "model name" and model in ("", platform.machine(), platform.processor()):
-                model = val.strip()
-            elif key in ("flags", "Features") and not flags:
-                flags = set(val.split())
-    except OSError:
-        pass
-    isa = next((f for f in _ISA if f in flags), platform.machine())
-    return {"model": model, "isa": isa, "cores": os.cpu_count()}
+def kernel() -> dict:
+    """The LMI kernel's state in this process: ``path`` ("ffi" or "jax"), ``reason``
+    (why not the kernel), ``lanes``, ``isa`` (what it was built for) and ``key``."""
+    from hmc_jax.lmi import kernel_path
+    st = kernel_path.status()
+    return {k: st.get(k) for k in ("path", "reason", "lanes", "isa", "key")}
 
 
 def info() -> dict:
-    """The machine block of a result: :func:`cpu`, the JAX devices and the kernel path."""
+    """The machine block of a result: :func:`cpu`, the JAX devices and the kernel."""
     import jax
 
-    from hmc_jax.lmi import _kernel
-    ok = _kernel.available()
+    k = kernel()
     return {"cpu": cpu(), "devices": [str(d) for d in jax.devices()],
-            "kernel": "cpu-kernel (C++ via jax.ffi)" if ok else
-                      f"pure-JAX (no kernel: {_kernel.unavailable_reason()})"}
+            "default_backend": jax.default_backend(), "lmi_kernel": k,
+            # the line older results carried, kept for reading them side by side
+            "kernel": "cpu-kernel (C++ via jax.ffi)" if k["path"] == "ffi" else
+                      f"pure-JAX (no kernel: {k['reason']})"}
+
+
+__all__ = ["cpu", "info", "kernel"]

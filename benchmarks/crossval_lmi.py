@@ -327,6 +327,8 @@ def main() -> None:
                     help="IPMConfig(unroll=False): faster compile, slower solve")
     args = ap.parse_args()
     out = run(args.n, args.seed, unroll=not args.no_unroll)
+    import _machine
+    out["machine"] = _machine.info()
     text = json.dumps(out, indent=2, default=float)
     print(text)
     if args.json:

@@ -153,6 +153,8 @@ def main(argv=None):
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     res = measure(args.draws, args.channels, args.steps, repeats=args.repeats)
+    import _machine
+    res["machine"] = _machine.info()
     text = json.dumps(res, indent=2)
     print(text)
     if args.json:

@@ -169,6 +169,8 @@ def main(argv=None):
         # engine's default (the kernel on a CPU)
         "track_step_us": {"target": "<= 30", "value": out["us_per_instance_track_step_kernel"],
                           "met": bool(out["us_per_instance_track_step_kernel"] <= 30)}}
+    import _machine
+    out["machine"] = _machine.info()
     text = json.dumps(out, indent=2)
     print(text)
     if args.json:

@@ -87,7 +87,9 @@ def main(argv=None) -> int:
                         "rel_diff_fd_1e-3": float(np.max(np.abs(d - fd[1e-3])) / np.max(np.abs(fd[1e-3])))}
         out.append(row)
         print(json.dumps(row), flush=True)
-    Path(a.json).write_text(json.dumps({"step": a.step, "instances": out}, indent=1))
+    import _machine
+    Path(a.json).write_text(json.dumps({"step": a.step, "instances": out,
+                                        "machine": _machine.info()}, indent=1))
     return 0
 
 

@@ -309,6 +309,8 @@ def main(argv=None):
     res = {"study": args.study, "draws": D, "warmup_steps": args.warmup,
            "device": str(jax.devices()[0]), "platform": platform.platform(),
            "jax": jax.__version__}
+    import _machine
+    res["machine"] = _machine.info()
     for mode in args.modes.split(","):
         r, (cfg, ctl, carry) = profile_mode(st, batch, mode, args)
         res[mode] = r

@@ -358,7 +358,9 @@ def main(argv=None) -> int:
     if a.figure_only:
         figure(json.loads(Path(a.figure_only).read_text()), Path(a.figure))
         return 0
-    res = {"machine": {"python": platform.python_version(), "cpus": __import__("os").cpu_count()}}
+    import _machine
+    res = {"machine": {**_machine.info(), "python": platform.python_version(),
+                       "cpus": __import__("os").cpu_count()}}
     if a.only is None:
         res["analytic"] = [analytic(3.0), analytic(4.5)]
     if a.first_failure or a.only == "first-failure":

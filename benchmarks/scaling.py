@@ -98,9 +98,10 @@ def main() -> int:
         for name, r in results.items():
             r["speedup_vs_in_process"] = r["draws_per_s"] / base["draws_per_s"]
             r["rows_identical"] = bool(tables[name].equals(tables["in_process"]))
+    import _machine
     doc = {"study": a.study, "duration_s": a.duration_s, "draws": a.draws, "chunk": a.chunk,
-           "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                       "python": platform.python_version()},
+           "machine": {**_machine.info(), "cpus": os.cpu_count(),
+                       "platform": platform.platform(), "python": platform.python_version()},
            "results": results}
     Path(a.json).write_text(json.dumps(doc, indent=2) + "\n")
     for name, r in results.items():

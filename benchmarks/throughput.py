@@ -189,6 +189,8 @@ def main(argv=None):
            "draw_steps_per_s_bare_cvxpy": rate_bare, "bare_cvxpy_solves": n_bare,
            "bare_cvxpy_ms_per_solve": 1e3 * t_bare / n_bare,
            "ratio_reference_bare": rate_ref / rate_bare}
+    import _machine
+    res["machine"] = _machine.info()
     res["tracking_kernel"] = _jax_track.use_kernel(lmi.TrackConfig())  # the engine's default
     for resolve in modes:
         out, compile_s, run_s = _engine(st, batch, resolve)

@@ -208,7 +208,8 @@ def main(argv=None):
                     help="also run resolve = 'cached' on the same draws")
     args = ap.parse_args(argv)
     its = [int(v) for v in args.iterations.split(",")]
-    res = {"device": str(jax.devices()[0]), "studies": []}
+    import _machine
+    res = {"device": str(jax.devices()[0]), "machine": _machine.info(), "studies": []}
     for p in args.studies.split(","):
         path = p if Path(p).is_absolute() else str(ROOT / p)
         res["studies"].append(one_study(path, args.draws, args.steps, its, args.a_every,

@@ -1,4 +1,4 @@
-"""Command line: ``hmc-jax run | campaign | search | rare | margin | report | replay | compare | keys``.
+"""Command line: ``hmc-jax run | campaign | search | rare | margin | report | replay | compare | keys | info``.
 
 Exit codes: 0 success; 2 bad input: a study key, an argument, an unusable ``--out``, a
 damaged or changed input file (one line naming it and what is allowed; nothing is
@@ -107,7 +107,11 @@ def _indices(flag: str, text: str) -> list[int]:
 def _cmd_replay(args) -> int:
     from .analysis.replay import replay
     r = replay(args.dir, args.draw, args.out, alone=args.alone)
-    verdict = ("reproduced" if r["reproduced"] else "NOT reproduced") if not args.alone \
+    note = r.get("lmi_kernel_note")
+    if note:
+        print(f"draw {r['draw']}: {note}", file=sys.stderr)
+    verdict = ("reproduced" if r["reproduced"] else "NOT reproduced"
+               + (" (another LMI path: see above)" if note else "")) if not args.alone \
         else "run alone (agreement about 1e-5 rad, not compared to a tolerance)"
     print(f"draw {r['draw']}: status {r['status_replayed']} (stored {r['status_stored']}), "
           f"largest metric difference {r['max_abs_diff']:.3g} ({r['max_abs_diff_column']}): "
@@ -314,6 +318,25 @@ def _cmd_margin(args) -> int:
     return 0
 
 
+def _cmd_info(args) -> int:
+    from . import info
+    if args.build_kernel:
+        from .lmi import kernel_path
+        try:
+            k = kernel_path.build(force=True)
+        except Exception as exc:  # noqa: BLE001 - a build that cannot start: its reason
+            k = {"path": "jax", "reason": f"{type(exc).__name__}: {_one_line(exc)}"}
+        print(json.dumps(k, indent=1) if args.json else "\n".join(info.kernel_lines(k)))
+        if k.get("path") != "ffi":
+            print(f"hmc-jax: error: the CPU kernel was not built: {k.get('reason')}",
+                  file=sys.stderr)
+            return 1
+        return 0
+    res = info.gather()
+    print(json.dumps(res, indent=1) if args.json else info.text(res))
+    return 0
+
+
 def _cmd_keys(args) -> int:
     from .study import describe
     print(describe())
@@ -449,6 +472,13 @@ def main(argv=None) -> int:
     cp.set_defaults(fn=_cmd_compare)
     k = sub.add_parser("keys", help="list every study key with its default and meaning")
     k.set_defaults(fn=_cmd_keys)
+    inf = sub.add_parser("info", help="versions, devices, CPU, the LMI kernel's state and "
+                         "the compilation cache of this installation")
+    inf.add_argument("--json", action="store_true", help="print it as JSON")
+    inf.add_argument("--build-kernel", action="store_true", help="build the C++ LMI kernel "
+                     "now (again after a failed build) and print its state: exit 0 when "
+                     "it is built, 1 with the reason when not")
+    inf.set_defaults(fn=_cmd_info)
     try:
         args = ap.parse_args(argv)
     except SystemExit as exc:  # --help (0) or a bad argument (2, its line already printed)

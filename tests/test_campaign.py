@@ -30,7 +30,7 @@ def test_rows_and_columns(campaign):
     assert list(df["draw"]) == list(range(6))
     for col in ("draw", "seed", "kyy", "kye", "kxx", "status", "alpha_err_deg",
                 "max_abs_de_deg", "lmi_fallback_steps", "lmi_uncertified_steps",
-                "lmi_resolves", "passed"):
+                "lmi_resolves", "passed", "lmi_kernel"):
         assert col in df.columns, col
     assert (df["seed"] == 7).all()
     man = json.loads((out / "manifest.json").read_text())

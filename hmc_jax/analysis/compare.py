@@ -17,6 +17,12 @@ pass rates are no answer to the same question): it is listed under ``not_compara
 with the reason, with the requirement ``all`` and the metrics whose definition differs,
 ``comparable`` is false and ``warnings`` says so, one line each.
 
+The LMI path each campaign's rows ran in (``lmi_kernel``: the C++ CPU kernel or pure
+JAX) is read from the rows: where the two differ, a warning says so (not a refusal: the
+two paths agree to rounding per step, but a closed loop's discrete decisions can amplify
+that, so part of a paired difference may be the path's). Folders written before the
+column existed are "unknown" and draw no warning.
+
 The output folder (``compare.json``, strict JSON, and ``compare.md``) is written whole
 (:func:`hmc_jax.files.replace_folder`), or not at all.
 """
@@ -30,6 +36,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from ..campaign.folder import UNKNOWN_KERNEL, kernel_labels
 from ..models.channels import MODEL_PARAMS
 from ..study.requirements import requirements
 from . import statistics as analysis
@@ -107,6 +114,20 @@ def _not_same(a: dict | None, b: dict | None) -> str | None:
     return "; ".join(f"{k} {a[k]!r} in A, {b.get(k)!r} in B" for k in keys) or None
 
 
+def kernel_difference(labels_a: list[str], labels_b: list[str]) -> str | None:
+    """The warning when campaigns A and B ran in different LMI paths (their rows'
+    :func:`hmc_jax.campaign.folder.kernel_labels`); None when they are the same or
+    either side's path is unknown."""
+    ka = [x for x in labels_a if x != UNKNOWN_KERNEL]
+    kb = [x for x in labels_b if x != UNKNOWN_KERNEL]
+    if not ka or not kb or ka == kb:
+        return None
+    return (f"the LMI path differs: A ran {', '.join(ka)}, B ran {', '.join(kb)} (the C++ "
+            "CPU kernel and pure JAX agree to rounding per step, which closed-loop "
+            "decisions can amplify: part of a difference between A and B may be the "
+            "path's)")
+
+
 def compare(dir_a: str | Path, dir_b: str | Path) -> dict:
     """The comparison, JSON-ready (``requirements`` and ``metrics`` lists, what differs
     and what is not comparable: module docstring)."""
@@ -115,6 +136,12 @@ def compare(dir_a: str | Path, dir_b: str | Path) -> dict:
     ia, ib = ma.get("identity", {}) or {}, mb.get("identity", {}) or {}
     diffs = [{"what": "campaign", "key": k, "a": ia.get(k), "b": ib.get(k)}
              for k in IDENTITY_KEYS if ia.get(k) != ib.get(k)]
+    la, lb = kernel_labels(da), kernel_labels(db)
+    if la != lb:
+        diffs.append({"what": "campaign", "key": "lmi_kernel", "a": la, "b": lb})
+    key_a, key_b = ((m.get("lmi_kernel") or {}).get("key") for m in (ma, mb))
+    if la == lb and key_a and key_b and key_a != key_b:  # the same path, another build
+        diffs.append({"what": "campaign", "key": "lmi_kernel.key", "a": key_a, "b": key_b})
     diffs += study_differences(sa, sb)
     ra, rb = _requirement_defs(sa), _requirement_defs(sb)
     not_comparable = []
@@ -187,7 +214,11 @@ def compare(dir_a: str | Path, dir_b: str | Path) -> dict:
                           "abs_error_median_b": float(np.nanmedian(eb)), "test": test,
                           "p_value": pv, "significant": bool(pv < ALPHA)})
     warnings = [f"{n['kind']} {n['name']} not compared: {n['reason']}" for n in not_comparable]
+    path_note = kernel_difference(la, lb)
+    if path_note:
+        warnings.append(path_note)
     return {"a": str(dir_a), "b": str(dir_b), "study_a": sa.study.name, "study_b": sb.study.name,
+            "lmi_kernel": {"a": la, "b": lb, "differs": path_note is not None},
             "comparable": not any(n["kind"] == "requirement" for n in not_comparable),
             "differences": diffs, "not_comparable": not_comparable, "warnings": warnings,
             "paired": paired, "draws_a": len(da), "draws_b": len(db), "alpha": ALPHA,

@@ -12,6 +12,13 @@ compiled arithmetic on the same batch and its row is reproduced exactly (compare
 row, the replayed row and their largest difference; strict JSON, a missing value
 ``null``) and the single-run figures, all at once into the output folder. A metric NaN in
 one row only differs by +inf: never reproduced.
+
+Bitwise holds on the same LMI path only: a row records the path it ran in
+(``lmi_kernel``: the C++ CPU kernel ``"ffi/avx2x4"`` or ``"jax"``), and a replay in a
+process that runs the other one (``HMC_JAX_NO_KERNEL``, no compiler, another machine)
+says so (``lmi_kernel_note``): the two agree to rounding per step, which the closed
+loop's discrete decisions can amplify. A row without the column (an older folder) is
+replayed as before, without a note.
 """
 from __future__ import annotations
 
@@ -20,7 +27,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..campaign.chunks import run_draw
+from ..campaign.chunks import replay_kernel, run_draw
+from ..campaign.folder import KERNEL_COLUMN
 from ..campaign.draws import draw_study, sample
 from ..errors import AnalysisError
 from ..files import check_replaceable, replace_folder, write_json, write_parquet
@@ -42,6 +50,36 @@ def _mates(df: pd.DataFrame, draw: int, size: int, index: int) -> list[int] | No
     if not same or same != list(range(first, first + len(same))) or len(same) > size:
         return None
     return same
+
+
+def _path_words(label: str, reason: str | None = None) -> str:
+    """An LMI path's label in words: "the CPU kernel (ffi/avx2x4)", "pure JAX (why)"."""
+    if label.startswith("ffi/"):
+        return f"the CPU kernel ({label})"
+    if label == "jax":
+        return "pure JAX" + (f" ({reason})" if reason else "")
+    return f"the LMI paths {label}" + (f" ({reason})" if reason else "")
+
+
+def kernel_note(stored: str | None, now: dict, manifest_kernel: dict | None = None
+                ) -> str | None:
+    """The line saying that the row ``stored`` (its ``lmi_kernel`` label; None: not
+    recorded) ran in another LMI path than this process's ``now``
+    (:func:`hmc_jax.campaign.chunks.replay_kernel`), or in another build of the kernel
+    than the manifest's (``manifest_kernel``, the folder's ``lmi_kernel``); None when
+    they are the same or the row's is unknown."""
+    if stored is None or stored == "unknown":
+        return None
+    tail = "expect differences at rounding level that closed-loop decisions can amplify"
+    if stored != now["label"]:
+        return (f"this draw ran with {_path_words(stored)}; this replay runs "
+                f"{_path_words(now['label'], now.get('reason'))}: {tail}")
+    built = (manifest_kernel or {}).get("key")
+    if (now.get("path") == "ffi" and (manifest_kernel or {}).get("label") == stored
+            and built and now.get("key") and built != now["key"]):
+        return (f"this draw ran with another build of the CPU kernel ({stored}, key "
+                f"{built}) than this replay's (key {now['key']}): {tail}")
+    return None
 
 
 def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
@@ -75,6 +113,9 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
         mates = _mates(df, int(draw), size, index)
     row, traj = run_draw(study, table, int(draw), seed, batch_size=size, batch_index=index,
                          mates=mates)
+    recorded = stored.get(KERNEL_COLUMN)
+    recorded = None if recorded is None or pd.isna(recorded) else str(recorded)
+    now = replay_kernel(study)
     new = row.iloc[0]
     diffs = {}
     for c in row.columns:
@@ -94,6 +135,8 @@ def replay(folder: str | Path, draw: int, out: str | Path | None = None, *,
               "status_stored": stored["status"], "status_replayed": new["status"],
               "passed_stored": bool(stored["passed"]), "passed_replayed": bool(new["passed"]),
               "max_abs_diff": diffs[worst], "max_abs_diff_column": worst,
+              "lmi_kernel_stored": recorded, "lmi_kernel_replayed": now["label"],
+              "lmi_kernel_note": kernel_note(recorded, now, manifest.get("lmi_kernel")),
               "tolerance": TOLERANCE if not alone else None,
               "reproduced": bool(diffs[worst] <= TOLERANCE and
                                  stored["status"] == new["status"]),

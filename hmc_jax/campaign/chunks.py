@@ -6,7 +6,9 @@ A chunk's inputs are built column-wise from the draw table in one call
 (:func:`hmc_jax.campaign.draws.engine_draws`), padded to the chunk size so every chunk
 has the same shapes and nothing recompiles. A chunk whose program raises is recorded
 as data (every draw of it ``status = "error"``, the exception in ``error``), never
-stopping the campaign.
+stopping the campaign. Every row says which LMI path ran it (``lmi_kernel``: the C++ CPU
+kernel, e.g. ``"ffi/avx2x4"``, or ``"jax"``; :func:`hmc_jax.loops.settings.lmi_kernel`):
+the two agree to rounding per step, not bitwise over a closed loop.
 """
 from __future__ import annotations
 
@@ -17,9 +19,10 @@ import numpy as np
 import pandas as pd
 
 from ..loops import engine, trajectory
-from ..loops.settings import EngineSetup, engine_setup
+from ..loops.settings import EngineSetup, engine_config, engine_setup, lmi_kernel
 from ..study import Study
 from . import draws, records
+from .folder import KERNEL_COLUMN
 
 
 def _host(tree):
@@ -58,8 +61,15 @@ def run_chunk(study: Study, table: pd.DataFrame, ids: Sequence[int], size: int, 
     # only to ~1e-5 rad (docs/engine.md)
     rows["batch_size"] = size
     rows["batch_index"] = np.arange(len(ids))
+    rows[KERNEL_COLUMN] = lmi_kernel(setup.config)["label"]  # the path this process ran
     params = _rows_of(table, ids).drop(columns="draw")
     return pd.concat([rows.iloc[:, :2], params, rows.iloc[:, 2:]], axis=1)
+
+
+def replay_kernel(study: Study) -> dict:
+    """The LMI path :func:`run_draw` runs ``study``'s draws in, in this process
+    (:func:`hmc_jax.loops.settings.lmi_kernel`, its ``label`` included)."""
+    return lmi_kernel(engine_config(study, record=True))
 
 
 def run_trajectories(study: Study, table: pd.DataFrame, ids: Sequence[int], size: int,

@@ -3,7 +3,8 @@
 Layout of ``hmc-jax campaign STUDY.toml --draws N --out DIR``::
 
     DIR/manifest.json          identity (study hash, seed, sampler, draws, chunk size,
-                               LMI policy) + versions + timings; written FIRST
+                               LMI policy) + versions + timings + the LMI path the
+                               rows ran in (``lmi_kernel``); written FIRST
     DIR/study.toml             the study file's text (UTF-8, without a byte-order mark;
                                its parsed content hashes to identity.study_sha256)
     DIR/.lock                  the lock (flock) and its holder: PID, host, command
@@ -115,6 +116,47 @@ def versions() -> dict:
         pass
     v["devices"] = [str(d) for d in jax.devices()]
     return v
+
+
+#: the draws table's column naming the LMI path each row ran in: the C++ CPU kernel
+#: (``"ffi/avx2x4"``) or pure JAX (``"jax"``) (:func:`hmc_jax.loops.settings.lmi_kernel`)
+KERNEL_COLUMN = "lmi_kernel"
+UNKNOWN_KERNEL = "unknown"
+
+
+def kernel_labels(*tables: pd.DataFrame) -> list[str]:
+    """The LMI paths the rows of ``tables`` ran in, sorted: ``"unknown"`` for rows
+    without one (a table, or a chunk, written before the column existed)."""
+    out = set()
+    for df in tables:
+        if KERNEL_COLUMN not in df.columns:
+            if len(df):
+                out.add(UNKNOWN_KERNEL)
+        else:
+            out.update(df[KERNEL_COLUMN].fillna(UNKNOWN_KERNEL).astype(str))
+    return sorted(out)
+
+
+def kernel_summary(labels: list[str] | None, seen) -> dict:
+    """The manifest's ``lmi_kernel``: ``labels`` (the table's :func:`kernel_labels`) and
+    the path dicts the processes that ran its rows reported (``seen``). One path: that
+    path's dict (``path``, ``lanes``, ``isa``, ``key`` or ``path``, ``reason``) with
+    ``labels``; rows of several paths (a resume in another process, Dask workers that
+    differ): ``{"path": "several", "labels", "seen"}``."""
+    uniq = []
+    for d in seen:
+        if d and d not in uniq:
+            uniq.append(d)
+    labels = list(labels) if labels is not None else sorted({d.get("label") for d in uniq})
+    if len(labels) != 1:
+        return {"path": "several" if labels else UNKNOWN_KERNEL, "labels": labels,
+                "seen": uniq}
+    mine = [d for d in uniq if d.get("label") == labels[0]]
+    if len(mine) == 1:
+        return {**mine[0], "labels": labels}
+    path = ("mixed" if labels[0].startswith("solve=") else labels[0].partition("/")[0])
+    return {"path": path, "label": labels[0], "labels": labels,
+            **({"seen": mine} if mine else {})}
 
 
 def identity(study: Study, draws: int, seed: int, sampler: str, resolve: str,

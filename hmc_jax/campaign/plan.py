@@ -31,7 +31,7 @@ from typing import AbstractSet, Iterator, Sequence
 
 import numpy as np
 
-from ..loops.settings import EngineSetup, engine_setup
+from ..loops.settings import EngineSetup, engine_setup, lmi_kernel
 from ..study import Study, loads
 
 _CACHE: dict[tuple[str, int], "_Programs"] = {}
@@ -133,14 +133,16 @@ def run_chunk_task(study_text: str, seed: int, draws: int, ids: Sequence[int], s
     Returns ``{"ids", "rows" (DataFrame, or None when ``rows`` is False: a chunk already
     stored whose trajectories were asked for later), "trajectories" ({draw: DataFrame}),
     "trajectory_errors" ({draw: message}), "worker", "host", "pid", "seconds",
-    "first_in_process"}``: ``first_in_process`` marks the task that paid this process's
-    compile (or its load from the persistent cache). A chunk whose engine run raises is
-    rows with status ``error`` (:func:`hmc_jax.campaign.chunks.run_chunk`), and a
+    "first_in_process", "lmi_kernel"}``: ``first_in_process`` marks the task that paid
+    this process's compile (or its load from the persistent cache); ``lmi_kernel`` the
+    LMI path this process ran the rows in (:func:`hmc_jax.loops.settings.lmi_kernel`:
+    a Dask worker may differ from the driver, e.g. without a compiler). A chunk whose
+    engine run raises is rows with status ``error`` (:func:`hmc_jax.campaign.chunks.run_chunk`), and a
     trajectory that cannot be computed is a message, not an exception. With
     ``gradients`` (and ``rows``) also ``"gradients"``: the chunk's derivative rows
     (:func:`hmc_jax.campaign.gradients.gradient_rows`, the same padded batch run by the
-    forward-mode program; NaN with the exception in ``error`` if it raises) and
-    ``"gradient_seconds"``.
+    forward-mode program; NaN with the exception in ``error`` if it raises),
+    ``"gradient_seconds"`` and ``"gradient_lmi_kernel"`` (that program's LMI path).
     """
     from . import chunks
     from .draws import sample
@@ -174,7 +176,10 @@ def run_chunk_task(study_text: str, seed: int, draws: int, ids: Sequence[int], s
     return {"ids": ids, "rows": out, "gradients": grads, "gradient_seconds": grad_s,
             "trajectories": traj, "trajectory_errors": errors,
             "worker": _worker_name(), "host": socket.gethostname(), "pid": os.getpid(),
-            "seconds": time.perf_counter() - t0, "first_in_process": first}
+            "seconds": time.perf_counter() - t0, "first_in_process": first,
+            "lmi_kernel": lmi_kernel(prog.setup.config),
+            **({"gradient_lmi_kernel": lmi_kernel(prog.setup.config, derivative=True)}
+               if rows and gradients else {})}
 
 
 def _worker_name() -> str:

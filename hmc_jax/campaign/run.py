@@ -6,7 +6,8 @@ this process, or Dask workers), open (or resume) the folder
 (:mod:`hmc_jax.campaign.plan`: each task samples its own rows and runs them, and records
 the trajectories asked for among its draws), write each chunk's rows and trajectories as
 they come back, then the whole table and the manifest's totals (with which worker ran
-each chunk and how long it took). The driver alone writes the folder: workers need no
+each chunk, how long it took and which LMI path it ran in: ``lmi_kernel``, per chunk,
+per run and for the whole table). The driver alone writes the folder: workers need no
 shared file system.
 """
 from __future__ import annotations
@@ -156,6 +157,8 @@ def _run(ctx: _Context, progress: bool) -> Path:
                             (ctx.task(ctx.plan.chunk_of(a), rows=False) for a in stored))
     t_run = time.perf_counter()
     record: list[dict] = []
+    kernels: list[dict] = []       # the LMI paths the processes that ran chunks reported
+    grad_kernels: list[dict] = []  # ... and their derivative programs' (--gradients)
     lost: list[executors.ChunkLost] = []
     traj_errors: dict[int, str] = {}
     bar = None
@@ -168,6 +171,10 @@ def _run(ctx: _Context, progress: bool) -> Path:
             lost.append(res["lost"])
             continue
         ids = res["ids"]
+        # every process that ran a task (a stored chunk's trajectories too)
+        for key, into in (("lmi_kernel", kernels), ("gradient_lmi_kernel", grad_kernels)):
+            if res.get(key) and res[key] not in into:
+                into.append(res[key])
         if res.get("trajectories"):
             (out / folder.TRAJECTORIES).mkdir(exist_ok=True)
             for i, traj in res["trajectories"].items():
@@ -182,6 +189,7 @@ def _run(ctx: _Context, progress: bool) -> Path:
         record.append({"first": ids[0], "last": ids[-1], "worker": res["worker"],
                        "host": res["host"], "pid": res["pid"], "seconds": res["seconds"],
                        "first_in_process": res["first_in_process"],
+                       "lmi_kernel": (res.get("lmi_kernel") or {}).get("label"),
                        **({"gradient_seconds": res.get("gradient_seconds")}
                           if ctx.gradients else {})})
         if bar is not None:
@@ -193,9 +201,12 @@ def _run(ctx: _Context, progress: bool) -> Path:
                 "executor": {"kind": ctx.executor.name, "workers": ctx.executor.workers,
                              "compile_cache": ctx.compile_cache},
                 "chunks": sorted(record, key=lambda r: r["first"]),
+                "lmi_kernel": kernels,
                 # the first task of each process paid its compile (or cache load)
                 "first_chunk_s_per_process": {f"{r['host']}:{r['pid']}": r["seconds"]
                                               for r in record if r["first_in_process"]}}
+    if ctx.gradients:
+        run_info["gradient_lmi_kernel"] = grad_kernels
     if traj_errors:
         run_info["trajectory_errors"] = {str(i): m for i, m in sorted(traj_errors.items())}
     manifest["runs"].append(run_info)
@@ -229,7 +240,13 @@ def _run(ctx: _Context, progress: bool) -> Path:
                          "uncertified_gains_applied": _total(allrows, "lmi_uncertified_applied"),
                          "fallback_steps": _total(allrows, "lmi_fallback_steps"),
                          "resolves": _total(allrows, "lmi_resolves"),
-                         "budget_hits": _total(allrows, "lmi_budget_hits")})
+                         "budget_hits": _total(allrows, "lmi_budget_hits")},
+                    lmi_kernel=folder.kernel_summary(
+                        folder.kernel_labels(allrows),
+                        [d for r in manifest["runs"] for d in r.get("lmi_kernel") or []]))
+    if ctx.gradients:
+        manifest["lmi_kernel"]["gradients"] = folder.kernel_summary(
+            None, [d for r in manifest["runs"] for d in r.get("gradient_lmi_kernel") or []])
     write_json(out / folder.MANIFEST, manifest)
     return out / folder.TABLE
 

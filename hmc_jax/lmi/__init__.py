@@ -21,7 +21,8 @@ The pieces of one interior-point iteration, for benchmarks that time them, are
 tracking step's Newton steps run in a C++ kernel through ``jax.ffi`` (``_kernel``; the
 same arithmetic to rounding, the pure-JAX iteration kept as reference, GPU path and
 derivative: ``IPMConfig.kernel``, ``TrackConfig.kernel``; docs/engine.md, "The CPU
-kernel").
+kernel"); :mod:`hmc_jax.lmi.kernel_path` says which path a configuration runs in this
+process, and why.
 
 Stage 3 of study → models → lmi → loops → campaign → analysis → robust → cli: a problem
 comes in as arrays, so it imports only ``errors`` and ``enums``; never ``study``,
@@ -60,6 +61,7 @@ from ._jax_track import TrackConfig, TrackResult, TrackState
 from ._jax_track import from_warm as track_from_warm
 from ._jax_track import init as track_init
 from ._jax_track import step as track_step
+from . import kernel_path
 
 __all__ = [
     "CERTIFIED_CODE",
@@ -94,6 +96,7 @@ __all__ = [
     "is_certified",
     "jax_solve",
     "jax_warm_init",
+    "kernel_path",
     "lmi_blocks",
     "normalised_problem",
     "robust_gain",

@@ -11,7 +11,9 @@ is the only place that converts one into the other:
 - :func:`engine_setup` — the same values for the batched engine: the static
   :class:`~hmc_jax.loops.engine.EngineConfig` (one compilation per value) and the
   :class:`~hmc_jax.loops.engine.Controls` shared by every draw, built from
-  :func:`channel_settings`, so a draw run by either loop is the same problem.
+  :func:`channel_settings`, so a draw run by either loop is the same problem;
+- :func:`lmi_kernel` — which LMI path (C++ CPU kernel or pure JAX) an engine
+  configuration runs in this process (:mod:`hmc_jax.lmi.kernel_path`).
 
 The per-draw inputs of the engine (plant, initial angles, commands, noise), vectorised
 over a campaign's draw table, are :func:`hmc_jax.campaign.draws.engine_draws`.
@@ -147,5 +149,20 @@ def engine_setup(study: Study, *, record: bool = False, **config) -> EngineSetup
     return EngineSetup(engine_config(study, record=record, **config), controls(study))
 
 
+def lmi_kernel(config: engine.EngineConfig, derivative: bool = False) -> dict:
+    """Which LMI path the engine configuration ``config`` runs in this process: its
+    solves' (``config.solver.ipm``) and, under the policies that follow the path
+    (``tracking``, ``central``), its tracking steps' (``config.track``), as
+    :func:`hmc_jax.lmi.kernel_path.describe` gives it (``label`` included).
+    ``derivative``: the forward-mode derivative program (pure JAX, whatever the setting)."""
+    track = None
+    if config.resolve == "tracking":
+        track = config.track
+    elif config.resolve == "central":  # its Newton steps (engine._central_batch)
+        track = config.track._replace(recentre=engine.CENTRAL_STEPS,
+                                      iterations=engine.CENTRAL_STEPS)
+    return lmi.kernel_path.describe(config.solver.ipm, track, derivative)
+
+
 __all__ = ["COLD_ITERATIONS", "EngineSetup", "plant_params", "channel_prior",
-           "channel_settings", "engine_config", "controls", "engine_setup"]
+           "channel_settings", "engine_config", "controls", "engine_setup", "lmi_kernel"]

@@ -52,10 +52,10 @@ import pandas as pd
 
 from ..campaign import draws as _draws, records
 from ..campaign.gradients import check_differentiable, jacobian
-from ..campaign.folder import read_parquet
+from ..campaign.folder import KERNEL_COLUMN, read_parquet
 from ..errors import CampaignError
 from ..files import write_parquet
-from ..loops.settings import engine_setup
+from ..loops.settings import engine_setup, lmi_kernel
 from .evaluate import check_stored
 from ..study.requirements import MARGIN_PREFIX, STATUS_REQUIREMENT, requirements
 
@@ -196,6 +196,8 @@ class Differentiator:
         rows["batch_size"] = self.batch
         rows["batch_index"] = np.arange(n)
         rows["noise_draw"] = self.noise_draw
+        # forward mode: the kernels' JVP is the pure-JAX iteration's, primal included
+        rows[KERNEL_COLUMN] = lmi_kernel(self.setup.config, derivative=True)["label"]
         params = sub.iloc[:n].drop(columns="draw").reset_index(drop=True)
         rows = pd.concat([rows.iloc[:, :2], params, rows.iloc[:, 2:]], axis=1)
         return rows, J

@@ -32,7 +32,7 @@ from ..files import check_output_folder, write_json, write_text
 from ..study import load, loads, read_text
 from ..study.dispersion import largest_valid_scale
 from ..study.requirements import margin_column, requirement_margins, requirements
-from . import search as search_mod
+from . import output, search as search_mod
 from .cmaes import MIN_POPSIZE
 from .space import Space
 
@@ -118,7 +118,7 @@ def run_margin(study_path, out=None, *, scales="1,1.5,2,3,4", draws=None, budget
             raise CampaignError(f"--out {str(out)!r}: holds {other[:3]} that hmc-jax margin "
                                 "does not write; give a new folder")
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows, tables = [], []
     for s, text in zip(scales, texts):
         sub = out / f"scale-{_fmt(s)}"
         sub.mkdir(exist_ok=True)
@@ -133,6 +133,7 @@ def run_margin(study_path, out=None, *, scales="1,1.5,2,3,4", draws=None, budget
         man = folder.read_manifest(sub / "search")
         mc = folder.read_parquet(sub / "mc" / folder.TABLE)
         found = folder.read_parquet(sub / "search" / folder.TABLE)
+        tables += [mc, found]
         k, n = int(mc["passed"].sum()), len(mc)
         lo, hi = clopper_pearson(k, n)
         best = man["search"]["best"]
@@ -146,7 +147,7 @@ def run_margin(study_path, out=None, *, scales="1,1.5,2,3,4", draws=None, budget
                      "search_worst_requirement": best["requirement"],
                      "search_failures": man["search"]["failures"],
                      "failure_found": bool(k < n or man["search"]["failures"] > 0),
-                     "folder": sub.name,
+                     "folder": sub.name, "lmi_kernel": folder.kernel_labels(mc, found),
                      "requirements": per_requirement(mc, found, loads(text))})
     limit = largest_valid_scale(study)
     headline = summarize(rows, limit)
@@ -154,7 +155,9 @@ def run_margin(study_path, out=None, *, scales="1,1.5,2,3,4", draws=None, budget
                                    "draws": draws, "budget": budget, "scales": rows,
                                    "per_requirement": requirement_scales(rows),
                                    "largest_valid_scale": limit,
-                                   "headline": headline, "command": folder.command_line()})
+                                   "headline": headline,
+                                   "lmi_kernel": output.kernel_record(study, *tables),
+                                   "command": folder.command_line()})
     return out
 
 

@@ -6,6 +6,7 @@ and ``compare`` read it)::
     DIR/manifest.json   identity (kind "search" or "rare", study hash, seed, batch size
                         ``chunk`` and every argument that changes the rows) written
                         FIRST; status "created", then "complete" with the method's results
+                        and the LMI path its rows ran in (``lmi_kernel``)
     DIR/study.toml      the study as given
     DIR/.lock           the lock (flock) and its holder
     DIR/chunks/draws-A-B.parquet            every engine batch, as it finishes
@@ -33,6 +34,7 @@ from pathlib import Path
 from ..campaign import folder
 from ..errors import HmcError
 from ..files import remove_stale_temporaries, write_json, write_parquet
+from ..loops.settings import engine_config, lmi_kernel
 
 #: batch files of the method's own evaluations, and of a search's Monte Carlo baseline
 CHUNKS, BASELINE_CHUNKS = folder.CHUNKS, "chunks-baseline"
@@ -91,16 +93,29 @@ def open_folder(out: Path, ident: dict, study_text: str, flags: dict, what: str 
         yield old
 
 
-def finish(out: Path, manifest: dict, tables: dict) -> Path:
+def finish(out: Path, manifest: dict, tables: dict, study=None) -> Path:
     """The tables (each whole), then the manifest with status complete: the order that
-    lets a kill between them leave a folder the same command finishes."""
+    lets a kill between them leave a folder the same command finishes. With ``study``
+    the manifest also says which LMI path the tables' rows ran in (``lmi_kernel``:
+    :func:`kernel_record`)."""
     for name, df in tables.items():
         write_parquet(Path(out) / name, df)
+    extra = {} if study is None else {"lmi_kernel": kernel_record(study, *tables.values())}
     write_json(Path(out) / folder.MANIFEST, {
-        **manifest, "status": "complete", "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        **manifest, **extra, "status": "complete",
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "versions": folder.versions(), "git_revision": folder.git_revision(),
         "command": folder.command_line()})
     return Path(out)
+
+
+def kernel_record(study, *tables, derivative: bool = False) -> dict:
+    """The ``lmi_kernel`` of a manifest or result file: the labels of the rows of
+    ``tables`` (a batch read from the store keeps the label of the process that flew
+    it) and this process's path for ``study`` (``derivative``: its forward-mode
+    program's), :func:`hmc_jax.campaign.folder.kernel_summary`."""
+    return folder.kernel_summary(folder.kernel_labels(*tables),
+                                 [lmi_kernel(engine_config(study), derivative=derivative)])
 
 
 def complete(old: dict | None) -> bool:

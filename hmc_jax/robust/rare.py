@@ -214,4 +214,4 @@ def _rare(out, study, study_path, space, ident, target_cov, n, p0, budget, seed,
                            "levels": [_level_dict(lv) for lv in r.levels]}
                           for k, r in enumerate(runs)]},
     }
-    return output.finish(out, manifest, {"draws.parquet": rows})
+    return output.finish(out, manifest, {"draws.parquet": rows}, study)

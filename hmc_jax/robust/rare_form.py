@@ -289,7 +289,7 @@ def _sample(out, study, study_path, space, ident, res, diff, column, target_cov,
                  "seconds": t_form + time.perf_counter() - t0, "simulated": ev.flown,
                  "form_file": FORM_FILE},
     }
-    return output.finish(out, manifest, {"draws.parquet": rows})
+    return output.finish(out, manifest, {"draws.parquet": rows}, study)
 
 
 __all__ = ["DEFAULT_BATCH", "DEFAULT_BUDGET", "FORM_FILE", "check_arguments", "run_form"]

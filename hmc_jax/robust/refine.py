@@ -60,6 +60,7 @@ from ..campaign.draws import table_of_points
 from ..campaign.gradients import check_differentiable
 from ..errors import CampaignError
 from ..files import write_json, write_parquet
+from . import output
 from .derivatives import Differentiator, check_moves
 from .space import Space
 
@@ -191,6 +192,9 @@ def _write(out, study, space, column, budget, best, y0, table, message, nit, t0)
         "flights": len(f), "iterations": nit, "message": message,
         "lower": lower.tolist(), "upper": upper.tolist(),
         "seconds": time.perf_counter() - t0,
+        # the flights with derivatives: forward mode, the pure-JAX LMI iteration
+        "lmi_kernel": output.kernel_record(study, *([] if table is None else [table]),
+                                           derivative=True),
     }
     if table is not None:
         write_parquet(Path(out) / REFINE_TABLE, table)

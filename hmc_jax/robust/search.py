@@ -216,7 +216,7 @@ def _search(out, study, study_path, space, ident, column, budget, pop, seed,
                    "seconds": t_search, "simulated": ev.flown},
         "baseline": base_info,
     }
-    return output.finish(out, manifest, tables)
+    return output.finish(out, manifest, tables, study)
 
 
 def stored_count(out: Path) -> int:

@@ -38,7 +38,7 @@ from ..errors import CampaignError
 from ..files import check_output_folder, write_json
 from ..study import Study, loads, read_text
 from ..study.requirements import margin_column, requirement_margins, requirements
-from . import search as search_mod
+from . import output, search as search_mod
 from .space import Space
 
 #: A requirement whose margin spreads less than this over every ok draw is plant-independent.
@@ -77,7 +77,7 @@ def run_each(study_path, out=None, *, budget: int, population: int | None = None
     own = requirement_margins(mc, study)
     ok = (mc["status"] == "ok").to_numpy()
     traj = _trajectory(out / "mc", 0)
-    rows = []
+    rows, tables = [], [mc]
     for r in requirements(study):
         m = own[margin_column(r.name)][ok]
         flat = bool(ok.sum() >= 2 and np.ptp(m) <= FLAT)
@@ -88,13 +88,15 @@ def run_each(study_path, out=None, *, budget: int, population: int | None = None
                                         progress=progress, requirement=r.name,
                                         study=study, text=text)
             found = folder.read_parquet(sub / folder.TABLE)
+            tables.append(found)
         rows.append(worst_row(r, study, out, mc, found, flat,
                               decided_by(r, study, traj) if flat else None))
     write_json(out / WORST_FILE, {
         "study": study.study.name, "study_file": str(study_path), "budget_per_requirement":
         budget, "population": pop, "seed": seed, "flat_tolerance": FLAT,
         "simulations": budget * (1 + sum(not r["plant_independent"] for r in rows)),
-        "requirements": rows, "command": folder.command_line()})
+        "requirements": rows, "lmi_kernel": output.kernel_record(study, *tables),
+        "command": folder.command_line()})
     return out
 
 
