@@ -302,6 +302,11 @@ def run(n: int, seed: int, unroll: bool) -> dict:
     # Clarabel's "uncertified" (its point fails the eigenvalue check) and "solver_error"
     # decide nothing: they are counted in the confusion table, not compared
     det = opt & (kappa >= 1e-2)
+    # where the accurate re-solve did not certify (it happens: one determined instance
+    # of 1,000 on an AVX2 machine, whose Clarabel took another path), the reference is
+    # the default Clarabel solution, which is certified and optimal there; counted
+    no_acc = det & np.isnan(eK_acc)
+    eK_det = np.where(no_acc, eK, eK_acc)
     cs = np.asarray(cvx_status)
     checks = {
         "no_jax_certified_point_fails_numpy_eig": bad_cert == 0,
@@ -310,9 +315,13 @@ def run(n: int, seed: int, unroll: bool) -> dict:
             bool(np.all(jst[cs == "infeasible"] == "infeasible")),
         "a_within_1e-4_where_clarabel_optimal": bool(np.all(ea[opt] <= 1e-4)),
         "K_within_1e-3_vs_accurate_where_determined_(kappa>=1e-2)":
-            bool(np.all(eK_acc[det] <= 1e-3)),
+            bool(np.all(eK_det[det] <= 1e-3)),
     }
     out["verdict"] = {"checks": checks, "n_K_determined": int(det.sum()),
+                      "n_K_determined_without_accurate_reference (compared with the default "
+                      "Clarabel solution)": int(no_acc.sum()),
+                      "K_rel_err_vs_default_where_no_accurate_reference":
+                          [float(x) for x in eK[no_acc]],
                       "n_K_not_determined_(kappa<1e-2)": int((opt & ~(kappa >= 1e-2)).sum()),
                       "passed": bool(all(checks.values()))}
     return out

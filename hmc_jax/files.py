@@ -249,7 +249,7 @@ def _being_written(p: Path, pid: int) -> bool:
     this PID the registry says; one naming this PID that is not registered was left by a
     dead process whose PID this one reuses (a container restarts its PIDs). For another
     PID, whether that process runs."""
-    return p in interrupt.discardable() if pid == os.getpid() else _alive(pid)
+    return p in interrupt.discardable() if pid == os.getpid() else pid_alive(pid)
 
 
 def is_temporary(name: str) -> bool:
@@ -257,7 +257,8 @@ def is_temporary(name: str) -> bool:
     return _TMP.match(name) is not None
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (one of another user counts)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

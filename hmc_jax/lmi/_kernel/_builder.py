@@ -51,6 +51,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+from ...files import pid_alive
 from . import _watchdog
 
 try:  # POSIX: builds of a key serialised by a lock file
@@ -381,22 +382,12 @@ def _record(t: Target, reason: str, cmd, log: str) -> None:
         pass
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _remove_stale(t: Target) -> None:
     """Temporaries of this key left by processes that died while building."""
     prefix = f"track_newton-{t.key}."
     for path in t.cache.glob(f"{prefix}*.tmp*"):
         pid = path.name[len(prefix):].split(".")[0]
-        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+        if pid.isdigit() and int(pid) != os.getpid() and not pid_alive(int(pid)):
             path.unlink(missing_ok=True)
 
 
