@@ -89,6 +89,7 @@ SLOW_FIXTURES = {
     "test_derivatives.py": {"jac", "tiny_central", "aero_tracking", "aero_central"},
     "test_engine.py": {"setup"},                 # a recording engine program, 3 draws
     "test_faults.py": {"reference"},             # a campaign of its own
+    "test_kernel_build.py": {"built"},           # a real build of the kernel (15-19 s)
     "test_form_cli.py": {"form_folder"},         # FORM: a derivative program and IS
     "test_lmi_kernel.py": {"setup", "solves"},   # kernel and JAX solves and steps
     "test_lmi_track.py": {"compiled"},           # the path-following programs
