@@ -137,6 +137,7 @@ def test_the_lanes_follow_the_widest_instruction_set(macros, isa, lanes):
     assert _builder.isa_of(macros) == (isa, lanes)
 
 
+@pytest.mark.slow  # 6-10 s: subprocesses, compiler probes, a timeout
 @needs_cxx
 def test_the_target_asks_the_compiler(tmp_path):
     """This machine's target (AVX2 without AVX-512: avx2, 4 lanes), ``-msse2``: sse2 with
@@ -273,6 +274,7 @@ def test_an_unwritable_cache_falls_back(tmp_path, how):
 # ------------------------------------------------------------------- failed builds
 
 
+@pytest.mark.slow  # 6-10 s: subprocesses, compiler probes, a timeout
 @needs_cxx
 def test_a_hanging_compiler_is_stopped_and_recorded(tmp_path):
     """A compile that hangs is killed after HMC_JAX_KERNEL_BUILD_TIMEOUT with all it
@@ -299,6 +301,7 @@ def test_a_hanging_compiler_is_stopped_and_recorded(tmp_path):
     assert again["reason"] == status["reason"] and fake.compiles() == 1
 
 
+@pytest.mark.slow  # 6-10 s: subprocesses, compiler probes, a timeout
 @needs_cxx
 def test_a_failing_compiler_is_recorded_until_the_key_changes(tmp_path):
     """A compiler error: the reason carries its message, the log keeps the command and
@@ -319,6 +322,7 @@ def test_a_failing_compiler_is_recorded_until_the_key_changes(tmp_path):
     assert "the disk is on fire" in other["reason"]
 
 
+@pytest.mark.slow  # 6-10 s: subprocesses, compiler probes, a timeout
 @needs_cxx
 def test_a_killed_build_leaves_no_compiler(tmp_path):
     """A process SIGKILLed while its compiler runs: the watchdog kills the compiler

@@ -130,9 +130,13 @@ def test_campaign_rows_and_manifest_record_the_path(tiny_campaign):
         assert top["lanes"] == want["lanes"] and top["isa"] == want["isa"] and top["key"]
     else:
         assert top["reason"]
-    run = man["runs"][-1]
-    assert {c["lmi_kernel"] for c in run["chunks"]} == {want["label"]}
-    assert [k["label"] for k in run["lmi_kernel"]] == [want["label"]]
+    # the session's tiny campaign may have been resumed by other tests (runs without
+    # chunks): every run that ran chunks says which path each ran on
+    ran = [r for r in man["runs"] if r["chunks"]]
+    assert ran, man["runs"]
+    for run in ran:
+        assert {c["lmi_kernel"] for c in run["chunks"]} == {want["label"]}
+        assert [k["label"] for k in run["lmi_kernel"]] == [want["label"]]
 
 
 def test_a_worker_on_another_path_is_recorded_per_chunk(tiny_campaign, tmp_path,
