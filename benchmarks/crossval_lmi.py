@@ -91,6 +91,25 @@ def kw_of(inst: dict, i=None) -> dict:
                 ymax=pick(inst["ymax"]))
 
 
+def channel_problem(A, B, x, umax, ymax):
+    """One instance's LMI problem from its arrays (traceable: ``lmi_cost.py`` and
+    ``kernel_lanes.py`` vmap it)."""
+    import jax.numpy as jnp
+
+    from hmc_jax.lmi import problem_from_arrays
+
+    kw = kw_of({"umax": umax, "ymax": ymax})
+    kw["umax"] = jnp.reshape(kw["umax"], (1,))
+    return problem_from_arrays(A[None], B[None], x, WX, WU, **kw)
+
+
+def instance_args(inst: dict) -> tuple:
+    """``(A, B, x, umax, ymax)`` of every instance, as JAX arrays (channel_problem's)."""
+    import jax.numpy as jnp
+
+    return tuple(jnp.asarray(inst[k]) for k in ("A", "B", "x", "umax", "ymax"))
+
+
 def next_state(inst: dict, K: np.ndarray, rng) -> dict:
     """One closed-loop step x⁺ = (A + BK)x + d, uc drifting: the warm-start test."""
     out = dict(inst)

@@ -41,20 +41,14 @@ def _measure(n: int, repeats: int, march: str, lanes: int, cache: str, dump: str
 
     import _machine
     import hmc_jax  # noqa: F401  (float64)
-    from crossval_lmi import WU, WX, draw, kw_of, next_state
+    from crossval_lmi import channel_problem, draw, instance_args, next_state
     from hmc_jax import lmi
-    from hmc_jax.lmi import problem_from_arrays
 
     inst = draw(n, seed=0, infeasible_frac=0.0)
     cfg = lmi.JaxConfig(ipm=lmi.IPMConfig(max_iter=16, cold_iter=30, unroll=True, kernel="jax"))
     cfg_k = cfg._replace(ipm=cfg.ipm._replace(kernel="ffi"))
 
-    def prob(A, B, x, umax, ymax):
-        kw = kw_of({"umax": umax, "ymax": ymax})
-        kw["umax"] = jnp.reshape(kw["umax"], (1,))
-        return problem_from_arrays(A[None], B[None], x, WX, WU, **kw)
-
-    args_of = lambda d: tuple(jnp.asarray(d[k]) for k in ("A", "B", "x", "umax", "ymax"))  # noqa: E731
+    prob, args_of = channel_problem, instance_args
     w0 = lmi.jax_warm_init(prob(*(a[0] for a in args_of(inst))))
     W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (n,) + v.shape), w0)
     V = jax.vmap

@@ -40,12 +40,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import hmc_jax  # noqa: F401,E402  (float64)
-from crossval_lmi import WU, WX, draw, kw_of, next_state  # noqa: E402
+from crossval_lmi import channel_problem, draw, instance_args, next_state  # noqa: E402
 from hmc_jax import lmi  # noqa: E402
 from hmc_jax.lmi import pieces as P  # noqa: E402
 from hmc_jax.lmi.pieces import (affine_blocks, barrier_parameter, evaluate,  # noqa: E402
                                 normalise, structure)
-from hmc_jax.lmi import problem_from_arrays  # noqa: E402
 
 
 def main(argv=None):
@@ -60,12 +59,7 @@ def main(argv=None):
     cfg = lmi.JaxConfig(ipm=lmi.IPMConfig(max_iter=16, cold_iter=30, unroll=True, kernel="jax"))
     cfg_k = cfg._replace(ipm=cfg.ipm._replace(kernel="ffi"))
 
-    def prob(A, B, x, umax, ymax):
-        kw = kw_of({"umax": umax, "ymax": ymax})
-        kw["umax"] = jnp.reshape(kw["umax"], (1,))
-        return problem_from_arrays(A[None], B[None], x, WX, WU, **kw)
-
-    args_of = lambda d: tuple(jnp.asarray(d[k]) for k in ("A", "B", "x", "umax", "ymax"))  # noqa: E731
+    prob, args_of = channel_problem, instance_args
     w0 = lmi.jax_warm_init(prob(*(a[0] for a in args_of(inst))))
     W = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (args.n,) + v.shape), w0)
     solve = jax.jit(jax.vmap(lambda A, B, x, u, y, w: lmi.jax_solve(prob(A, B, x, u, y), w, cfg)))
