@@ -74,7 +74,8 @@ tests/test_layers.py checks it and this map against the tree.
     ``form`` HL-RF and importance sampling · ``derivatives`` margin gradients in the
     search and normal coordinates · ``rare_form`` ``rare --method form`` ·
     ``refine`` ``search --refine`` (L-BFGS-B) · ``tunable`` the controller's tunable
-    parameters · ``tune`` ``hmc-jax tune`` (CMA-ES on common draws, the verdict)
+    parameters · ``tune`` ``hmc-jax tune`` (CMA-ES on common draws, the verdict) ·
+    ``tune_refine`` ``tune --refine`` (L-BFGS-B on the quantile's forward-mode gradient)
 - ``runner``, ``cli``  the ``hmc-jax run`` writer and the command line on top;
   ``info`` what ``hmc-jax info`` says (versions, devices, the LMI kernel) and ``machine``
   the CPU's model and widest vector instruction set

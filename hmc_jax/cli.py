@@ -229,7 +229,9 @@ def _cmd_tune(args) -> int:
     out = run_tune(args.study, out, params=args.params, draws=args.draws, budget=args.budget,
                    population=args.population, seed=args.seed, objective=args.objective,
                    validate_draws=args.validate_draws, validate_seed=args.validate_seed,
-                   progress=not args.quiet, study=study, text=text)
+                   progress=not args.quiet, study=study, text=text,
+                   refine=args.refine, refine_budget=args.refine_budget,
+                   refine_radius=args.refine_radius)
     m = json.loads((out / "manifest.json").read_text())
     t, v = m["tune"], m["validation"]
 
@@ -240,6 +242,12 @@ def _cmd_tune(args) -> int:
           f"{t['population']} x {t['draws']} common draws", file=sys.stderr)
     print(f"  study's own  {line(t['study'])}", file=sys.stderr)
     print(f"  best         {line(t['best'])}", file=sys.stderr)
+    if t.get("refine"):
+        r = t["refine"]
+        print(f"  refine       {r['evaluations']} evaluations x {t['draws']} draws with "
+              f"derivatives ({r['message']}): " + (line(r["refined"]) if r["improved"]
+                                                   else "no point better than the best"),
+              file=sys.stderr)
     if v and v.get("all"):
         a = v["all"]
         print(f"  validation on {v['draws']} fresh draws (seed {v['seed']}): pass rate "
@@ -476,6 +484,14 @@ def main(argv=None) -> int:
                     "and the study's own parameters are each flown on (0: no validation)")
     tu.add_argument("--validate-seed", type=int, default=None, help="their seed (default "
                     "--seed + 1)")
+    tu.add_argument("--refine", action="store_true", help="then refine the best by "
+                    "L-BFGS-B on the gradient of the objective (quantile:Q or worst), "
+                    "forward mode over the common draws: refine.parquet")
+    tu.add_argument("--refine-budget", type=int, default=None, help="most evaluations of "
+                    "the refinement, each --draws flights with derivatives (default 8)")
+    tu.add_argument("--refine-radius", type=float, default=None, help="the refinement "
+                    "stays within this fraction of each parameter's unit range of the best "
+                    "(default 0.05)")
     tu.add_argument("--out", default=None, help="folder (default runs/<study name>-tune)")
     tu.add_argument("--quiet", action="store_true", help="no progress bar")
     tu.set_defaults(fn=_cmd_tune)

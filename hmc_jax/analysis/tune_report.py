@@ -36,6 +36,8 @@ from .tables import html_table, markdown_table  # noqa: E402
 #: the files of a tune folder (hmc_jax.robust.tune writes them, this module reads them)
 CANDIDATES, FLIGHTS, TUNED, VALIDATION = ("candidates.parquet", "flights.parquet",
                                           "tuned.toml", "validation.json")
+#: the refinement's evaluations (``--refine``)
+REFINE = "refine.parquet"
 VALIDATE_STUDY, VALIDATE_TUNED = "validate-study", "validate-tuned"
 
 
@@ -184,7 +186,7 @@ def write_tune_report(folder: Path, out: Path, manifest: dict) -> tuple[str, lis
     vals = pd.DataFrame([{"parameter": k, "range": next(s.split('=', 1)[1] for s in t["parameters"]
                                                           if s.startswith(k + "=")),
                           "study's own": own["values"][k], "tuned": v}
-                         for k, v in best["values"].items()])
+                         for k, v in t.get("tuned_values", best["values"]).items()])
     search = pd.DataFrame([{"": "study's own", **{k: own[k] for k in
                                                   ("objective", "failures", "mean_margin",
                                                    "worst_margin")}},
@@ -195,6 +197,20 @@ def write_tune_report(folder: Path, out: Path, manifest: dict) -> tuple[str, lis
                 f"parameters, {best['failures']} with the tuned ones "
                 f"({t['flights']} flights, {t['generations']} generations of "
                 f"{t['population']}).")
+    ref = t.get("refine")
+    ref_tab = None
+    if ref:
+        rt = read_parquet(folder / REFINE)
+        cols = ["evaluation", *[c for c in rt.columns if c in best["values"]], "objective",
+                "failures", "quantile_margin", "worst_margin", "order_draw",
+                "order_requirement"]
+        ref_tab = rt[[c for c in cols if c in rt.columns]]
+        headline += (f" Refinement (L-BFGS-B, forward-mode gradient, {ref['evaluations']} "
+                     f"evaluations of {t['draws']} draws: {ref['message']}): "
+                     + (f"objective {ref['start']['objective']:.5g} -> "
+                        f"{ref['refined']['objective']:.5g}, {ref['refined']['failures']} "
+                        "failing; the tuned values are the refined ones."
+                        if ref["improved"] else "no point better than the CMA-ES best."))
     figs = [fig_objective(cand, own, best)]
     if any("|" not in s for s in t["parameters"]):
         figs += [fig_paths(cand, t["parameters"], best),
@@ -243,6 +259,14 @@ def write_tune_report(folder: Path, out: Path, manifest: dict) -> tuple[str, lis
                          f"<div class='wide'>{html_table(marg)}</div>")
     md += ["## On the common draws", "", markdown_table(search), ""]
     parts.append(f"<h2>On the common draws</h2>{html_table(search)}")
+    if ref_tab is not None:
+        cap = ("Refinement from the CMA-ES best: one row per L-BFGS-B evaluation on the "
+               "common draws (evaluation 0 is the best itself, flown by the derivative "
+               "program); order_draw and order_requirement: the draw and requirement whose "
+               "margin is the objective there, whose gradient the step followed.")
+        md += ["## Refinement", "", cap, "", markdown_table(ref_tab), ""]
+        parts.append(f"<h2>Refinement</h2><p>{html.escape(cap)}</p>"
+                     f"<div class='wide'>{html_table(ref_tab)}</div>")
     for png, cap in figs:
         md += [f"- {cap}"]
         parts.append(f"<figure><img alt=\"{html.escape(cap, quote=True)}\" "

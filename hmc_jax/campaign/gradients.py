@@ -143,6 +143,40 @@ def _jacobian_jit(cfg, src, names, ctl, batch, values, basis):
     return out, m, dm
 
 
+def controls_jacobian(study: Study, setup: EngineSetup, batch: engine.Draw, tangents):
+    """``(outcome, J)``: the batch's outcome under ``setup.controls`` (shared by every
+    draw) and ``J[i, r, k] = ∂m_r/∂t_k`` ((B, R, K)), the derivative of draw i's margin
+    of requirement r along tangent k of the controls: ``tangents`` is a
+    :class:`~hmc_jax.loops.engine.Controls` whose every leaf has a leading axis of K
+    directions in the space of the controls (``ridge`` given: the identifier's weight
+    as data). The tuned parameters of ``hmc-jax tune --refine`` enter the controls
+    affinely (:func:`hmc_jax.robust.tunable.controls_tangent`), so a parameter's
+    direction is one such tangent. The same forward mode as :func:`jacobian` (the LMI
+    steps by their implicit rule, discrete decisions held); NaN for draws not ``ok``."""
+    reqs = requirements(study)
+    src = tuple(_metric_source(r) for r in reqs)
+    out, _, dm = _controls_jvp_jit(setup.config, src, setup.controls, batch, tangents)
+    bounds = np.array([r.bound for r in reqs])
+    J = -np.moveaxis(np.asarray(dm), 0, -1) / bounds[None, :, None]  # (B, R, K)
+    ok = np.asarray(out.status) == engine.DRAW_OK
+    return out, np.where(ok[:, None, None], J, np.nan)
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _controls_jvp_jit(cfg, src, ctl, batch, tangents):
+    """``(outcome, metrics (B, R), dmetrics (K, B, R))``: ``vmap`` of ``jvp`` over the K
+    tangents of the controls, the primal unbatched (computed once)."""
+    def f(c):
+        out = engine.run(cfg, c, batch)
+        return _select(out.metrics, src), out
+
+    def one(t):
+        return jax.jvp(f, (ctl,), (t,), has_aux=True)
+
+    m, dm, out = jax.vmap(one, out_axes=(None, 0, None))(tangents)
+    return out, m, dm
+
+
 def gradient_rows(study: Study, setup: EngineSetup, table: pd.DataFrame,
                   ids: Sequence[int], size: int, seed: int) -> pd.DataFrame:
     """The gradient table rows of draws ``ids`` (run as one padded batch of ``size``,
@@ -179,4 +213,4 @@ def _frame(study: Study, ids: Sequence[int], names, J: np.ndarray) -> pd.DataFra
 
 
 __all__ = ["NOT_DIFFERENTIABLE", "failed_rows", "check_differentiable", "with_values", "jacobian",
-           "gradient_rows"]
+           "controls_jacobian", "gradient_rows"]

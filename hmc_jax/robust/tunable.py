@@ -222,6 +222,41 @@ def stack(controls: list, draws: int):
         *controls)
 
 
+def controls_tangent(controls, params: tuple[Param, ...], values: dict, rtol: float = 1e-9):
+    """The direction of each continuous parameter in the space of the engine's controls,
+    per unit of its coordinate y (``--refine``'s tangents, :func:`hmc_jax.campaign.
+    gradients.controls_jacobian`): a :class:`~hmc_jax.loops.engine.Controls` whose leaves
+    have a leading axis, one entry per parameter.
+
+    Every tunable parameter enters the controls affinely (settings.channel_settings:
+    Wx = diag(q), Wu = [[R]], γ, dmax = d·(π/180)², the prior's mean, scale and bounds,
+    the ridge), so its direction is exact from two values of the map ``controls``
+    (values → Controls, the candidate's own, schema-validated study): at LOW and HIGH,
+
+        ∂C/∂v = (C(HIGH) − C(LOW)) / (HIGH − LOW),    ∂v/∂y = HIGH − LOW  or  v·ln(HIGH/LOW)
+
+    (``:log``). That the map is affine is checked, not assumed: C at the midpoint must be
+    the mean of the two within ``rtol``, or CampaignError names the parameter."""
+    cont = [p for p in params if not p.structural]
+    dirs = []
+    for p in cont:
+        lo, hi = ({**values, p.name: v} for v in (p.low, p.high))
+        mid = {**values, p.name: 0.5 * (p.low + p.high)}
+        c_lo, c_hi, c_mid = (jax.tree_util.tree_map(lambda x: np.asarray(x, float),
+                                                    controls(v)) for v in (lo, hi, mid))
+        for a, b, m in zip(*(jax.tree_util.tree_leaves(c) for c in (c_lo, c_hi, c_mid))):
+            scale = max(float(np.max(np.abs(a), initial=0.0)),
+                        float(np.max(np.abs(b), initial=0.0)), 1e-300)
+            if not np.allclose(m, 0.5 * (a + b), rtol=0.0, atol=rtol * scale):
+                raise CampaignError(f"--refine: parameter {p.name!r} does not enter the "
+                                    "controller's data affinely, so its direction cannot "
+                                    "be taken from two values; leave it out of --refine")
+        dv = (p.high - p.low) if not p.log else values[p.name] * math.log(p.high / p.low)
+        dirs.append(jax.tree_util.tree_map(lambda a, b: (b - a) / (p.high - p.low) * dv,
+                                           c_lo, c_hi))
+    return jax.tree_util.tree_map(lambda *d: jnp.asarray(np.stack(d)), *dirs)
+
+
 def values_at(params: tuple[Param, ...], y: np.ndarray) -> dict:
     """The continuous parameters' values at unit coordinates ``y`` (one per continuous
     parameter, in order)."""
@@ -246,4 +281,4 @@ def study_values(params: tuple[Param, ...], study: Study) -> dict:
 
 
 __all__ = ["CHANNEL_KEYS", "MPC_KEYS", "STRUCTURAL", "Param", "allowed", "candidate_study",
-           "parse", "stack", "study_values", "values_at", "with_values"]
+           "controls_tangent", "parse", "stack", "study_values", "values_at", "with_values"]

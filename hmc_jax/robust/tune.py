@@ -57,15 +57,17 @@ from ..errors import CampaignError
 from ..files import remove_stale_temporaries, write_parquet, write_text
 from ..study import Study, loads, read_text
 from ..study.requirements import margin_column, requirements
-from . import cmaes, output, tunable
+from . import cmaes, output, tunable, tune_refine
 from .cmaes import MIN_POPSIZE
 
 FLAGS = {"seed": "--seed", "chunk": "--population", "budget": "--budget",
          "objective": "--objective", "params": "--params", "draws": "--draws",
          "validate_draws": "--validate-draws", "validate_seed": "--validate-seed",
-         "study_sha256": "the study", "study_name": "the study"}
+         "study_sha256": "the study", "study_name": "the study",
+         "refine_budget": "--refine / --refine-budget", "refine_radius": "--refine-radius"}
 from ..analysis.tune_report import (CANDIDATES, FLIGHTS, TUNED,  # noqa: E402,F401
                                     VALIDATE_STUDY, VALIDATE_TUNED, VALIDATION)
+from ..analysis.tune_report import REFINE as REFINE_TABLE  # noqa: E402
 #: the store of every generation's flights (read back on a rerun)
 GENERATIONS = "generations"
 #: a failed draw's margin (−inf) in the tie-breaking mean: twice a bound
@@ -226,7 +228,9 @@ def run_tune(study_path, out=None, *, params: str, draws: int, budget: int,
              population: int | None = None, seed: int | None = None,
              objective: str | None = None, validate_draws: int = 1000,
              validate_seed: int | None = None, progress: bool = True,
-             study: Study | None = None, text: str | None = None) -> Path:
+             study: Study | None = None, text: str | None = None,
+             refine: bool = False, refine_budget: int | None = None,
+             refine_radius: float | None = None) -> Path:
     """Run (or resume) the tune and write its folder (default ``runs/<name>-tune``)."""
     import tomllib
     study_path = Path(study_path)
@@ -238,19 +242,23 @@ def run_tune(study_path, out=None, *, params: str, draws: int, budget: int,
         text, study, table = _sobol_instead_of_saltelli(table, study_path)
     ps = tunable.parse(params, study, table)
     kind, q = parse_objective(objective)
+    refine_args = tune_refine.check_arguments(kind, refine, refine_budget, refine_radius)
     draws, budget, pop, seed, vdraws, vseed = check_arguments(
         study, draws, budget, population, seed, validate_draws, validate_seed)
     out = Path(out) if out is not None else default_out(study)
     ident = output.identity("tune", study, seed, pop, budget=budget,
                             objective=objective or "failure",
                             params=",".join(p.spec() for p in ps), draws=draws,
-                            validate_draws=vdraws, validate_seed=vseed)
+                            validate_draws=vdraws, validate_seed=vseed,
+                            # only with --refine: a tune without it keeps its identity
+                            **({"refine_budget": refine_args[0], "refine_radius": refine_args[1]}
+                               if refine_args is not None else {}))
     with output.open_folder(out, ident, text, FLAGS, what="tune") as old:
         if (out / GENERATIONS).is_dir():
             remove_stale_temporaries(out / GENERATIONS)
         if not output.complete(old):
             _tune(out, study, study_path, table, ps, kind, q, draws, budget, pop, seed,
-                  vdraws, vseed, ident, progress)
+                  vdraws, vseed, ident, progress, refine_args)
         return out
 
 
@@ -274,7 +282,7 @@ def _sobol_instead_of_saltelli(table: dict, study_path):
 
 
 def _tune(out, study, study_path, table, ps, kind, q, draws, budget, pop, seed, vdraws,
-          vseed, ident, progress) -> Path:
+          vseed, ident, progress, refine_args=None) -> Path:
     cont = [p for p in ps if not p.structural]
     struct = [p for p in ps if p.structural]
     own = tunable.study_values(ps, study)
@@ -289,9 +297,10 @@ def _tune(out, study, study_path, table, ps, kind, q, draws, budget, pop, seed, 
         bar = tqdm(total=gens * pop * draws * len(choices), unit="flight", file=sys.stderr,
                    desc=f"{study.study.name} tune")
     t0 = time.perf_counter()
-    flights, cands, runs = [], [], []
+    flights, cands, runs, flyers = [], [], [], []
     for choice in choices:
         fly = Flyer(table, choice, rows, seed, out / GENERATIONS, bar)
+        flyers.append(fly)
 
         def evaluate(y, generation, fly=fly, choice=choice):
             values = [{**tunable.values_at(ps, yk)} for yk in y]
@@ -326,6 +335,12 @@ def _tune(out, study, study_path, table, ps, kind, q, draws, budget, pop, seed, 
     best_values = {p.name: cand.iloc[best][p.name] for p in ps}
     best_values = {k: (int(v) if k in tunable.STRUCTURAL else float(v))
                    for k, v in best_values.items()}
+    refined = None
+    if refine_args is not None and cont:
+        refined, ref_table = _refine(cand, best, flyers, choices, struct, cont, kind, q,
+                                     refine_args, progress, study)
+        if refined["improved"]:
+            best_values = {**best_values, **refined["refined"]["values"]}
     tuned_text = _tuned_toml(table, best_values, study_path, ps, ident)
     write_text(out / TUNED, tuned_text)
     t_tune = time.perf_counter() - t0
@@ -343,7 +358,70 @@ def _tune(out, study, study_path, table, ps, kind, q, draws, budget, pop, seed, 
         "validation": validation,
     }
     tables = {CANDIDATES: cand, FLIGHTS: pd.concat(flights, ignore_index=True)}
+    if refined is not None:
+        manifest["tune"]["refine"] = refined
+        manifest["tune"]["tuned_values"] = best_values
+        tables[REFINE_TABLE] = ref_table
     return output.finish(out, manifest, tables, study)
+
+
+def _refine(cand, best, flyers, choices, struct, cont, kind, q, refine_args, progress, study):
+    """The refinement from the CMA-ES best (:mod:`hmc_jax.robust.tune_refine`): the
+    manifest's ``refine`` section and the table of its evaluations (one row each)."""
+    row = cand.iloc[best]
+    choice = {p.name: int(row[p.name]) for p in struct}
+    fly = flyers[choices.index(choice)]
+    y0 = np.array([float(row[f"y_{p.name}"]) for p in cont])
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=refine_args[0], unit="evaluation", file=sys.stderr,
+                   desc=f"{study.study.name} refine")
+    try:
+        r = tune_refine.refine(fly, tuple(cont), y0, kind, q, *refine_args, progress=bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    evals = []
+    for e, (frame, y, f) in enumerate(zip(r["frames"], r["y"], r["objectives"])):
+        s = score(frame["margin"].to_numpy(float), frame["passed"].to_numpy(bool), kind, q)
+        fails = {f"failures_{rq.name}": int(np.sum(~(frame[margin_column(rq.name)]
+                                                    .to_numpy(float) >= 0)))
+                 for rq in requirements(fly.base)}
+        i = tune_refine.order_index(frame["margin"].to_numpy(float), kind, q)
+        evals.append({"evaluation": e, **choice,
+                      KERNEL_COLUMN: str(frame[KERNEL_COLUMN].iloc[0]),
+                      **{p.name: float(frame[p.name].iloc[0]) for p in cont},
+                      **{f"y_{p.name}": float(v) for p, v in zip(cont, y)},
+                      **s, "order_draw": int(frame["draw"].iloc[i]),
+                      "order_requirement": str(frame["margin_requirement"].iloc[i]),
+                      **{f"grad_y_{p.name}": float(frame[f"grad_y_{p.name}"].iloc[i])
+                         for p in cont}, **fails})
+    table = pd.DataFrame(evals)
+    f = table["objective"].to_numpy(float) if len(table) else np.zeros(0)
+    k = int(np.argmin(np.where(np.isnan(f), np.inf, f))) if len(f) else None
+    start = float(row["objective"])
+    # a refined point must beat the best as CMA-ES measured it and as the derivative
+    # program measured the same point (two programs, equal up to rounding)
+    improved = bool(k is not None and k > 0 and f[k] < start and f[k] < f[0])
+    pick = table.iloc[k] if improved else None
+    return {
+        "method": tune_refine.METHOD, "budget": refine_args[0], "radius": refine_args[1],
+        "bounds": r["bounds"], "objective": kind if q is None
+        else f"quantile:{q:g}",
+        "start": {**_summary(row, cont + struct), "objective_with_derivatives":
+                  float(f[0]) if len(f) else None},
+        "evaluations": len(table), "flights": int(len(table) * len(fly.ids)),
+        "flown": r["flown"], "iterations": r["iterations"], "message": r["message"],
+        "seconds": r["seconds"], "improved": improved,
+        "refined": ({"evaluation": int(pick["evaluation"]),
+                     "values": {p.name: float(pick[p.name]) for p in cont},
+                     "objective": float(pick["objective"]), "failures": int(pick["failures"]),
+                     "failure_probability": float(pick["failure_probability"]),
+                     "mean_margin": float(pick["mean_margin"]),
+                     "worst_margin": float(pick["worst_margin"])} if improved else None),
+        "lmi_kernel": str(table[KERNEL_COLUMN].iloc[0]) if len(table) else None,
+    }, table
 
 
 def _product(lists):
