@@ -212,6 +212,12 @@ def refine(fly, params, y0: np.ndarray, kind: str, q: float | None, budget: int,
             stop["why"] = ("the objective's order statistic is a flight that is not ok "
                            "(margin -inf): no gradient there")
             raise _Stop
+        if len(ys) == 1 and not np.any(g):
+            i = order_index(rows["margin"].to_numpy(float), kind, q)
+            stop["why"] = (f"at the start the objective is draw {int(rows['draw'].iloc[i])}'s "
+                           f"margin of {rows['margin_requirement'].iloc[i]}, which no tuned "
+                           "parameter moves (a zero gradient): nothing to refine")
+            raise _Stop
         return f, g
 
     try:
