@@ -182,6 +182,8 @@ def write_tune_report(folder: Path, out: Path, manifest: dict) -> tuple[str, lis
                             f"({type(exc).__name__}: {exc})") from None
     study = load(folder / "study.toml")
     own, best = t["study"], t["best"]
+    ref = t.get("refine")
+    improved = bool(ref and ref["improved"])
     title = f"Controller tuning: {study.study.name}"
     vals = pd.DataFrame([{"parameter": k, "range": next(s.split('=', 1)[1] for s in t["parameters"]
                                                           if s.startswith(k + "=")),
@@ -190,14 +192,17 @@ def write_tune_report(folder: Path, out: Path, manifest: dict) -> tuple[str, lis
     search = pd.DataFrame([{"": "study's own", **{k: own[k] for k in
                                                   ("objective", "failures", "mean_margin",
                                                    "worst_margin")}},
-                           {"": "tuned", **{k: best[k] for k in
+                           {"": "CMA-ES best" if improved else "tuned", **{k: best[k] for k in
                                             ("objective", "failures", "mean_margin",
-                                             "worst_margin")}}])
+                                             "worst_margin")}}]
+                          + ([{"": "refined (tuned)", **{k: ref["refined"][k] for k in
+                                                        ("objective", "failures", "mean_margin",
+                                                         "worst_margin")}}] if improved else []))
     headline = (f"On {t['draws']} common draws: {own['failures']} failing with the study's "
-                f"parameters, {best['failures']} with the tuned ones "
+                f"parameters, {best['failures']} with the "
+                f"{'CMA-ES best' if improved else 'tuned ones'} "
                 f"({t['flights']} flights, {t['generations']} generations of "
                 f"{t['population']}).")
-    ref = t.get("refine")
     ref_tab = None
     if ref:
         rt = read_parquet(folder / REFINE)
