@@ -25,6 +25,12 @@ the first candidate of the first generation. The objective, minimised (``--objec
 Structural parameters (``identifier.window=30|50|100``) are tuned over their stated set:
 one program and one CMA-ES run of ``--budget`` flights' worth of candidates per value.
 
+**Refinement** (``--refine``, with ``quantile:Q`` or ``worst``): L-BFGS-B from the best
+candidate on the forward-mode gradient of the objective in the parameters, within
+``--refine-radius`` of it, at most ``--refine-budget`` evaluations of the N common draws
+(:mod:`hmc_jax.robust.tune_refine`); the refined point is the tuned one only where it
+measured lower than the best.
+
 **Verdict.** The best candidate (lowest objective over every generation, first on ties)
 is written into ``tuned.toml`` (the study with the tuned values, runnable by every
 command), and it and the study's own parameters are each flown as a campaign on
@@ -38,7 +44,9 @@ McNemar's exact test per requirement and for all): ``validation.json``.
 generation's flights, written as each finishes and read back on a rerun: a killed tune
 rerun with the same command ends bitwise as an uninterrupted one), ``flights.parquet``,
 ``candidates.parquet`` (one row per candidate: generation, values, objective, failures
-per requirement), ``tuned.toml``, the two validation campaigns, ``validation.json``.
+per requirement), with ``--refine`` ``generations/refine-*.parquet`` and
+``refine.parquet`` (one row per evaluation), ``tuned.toml``, the two validation
+campaigns, ``validation.json``.
 """
 from __future__ import annotations
 
