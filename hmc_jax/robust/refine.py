@@ -69,8 +69,24 @@ DEFAULT_BUDGET = 20
 METHOD = "L-BFGS-B (scipy.optimize.minimize, jac=True, bounds = the search box)"
 
 
-class _Stop(Exception):
-    """Ends the minimiser from inside its objective (budget spent, a flight not ok)."""
+class Stop(Exception):
+    """Ends the minimiser from inside its objective; its argument says why (budget
+    spent, a flight not ok)."""
+
+
+def lbfgsb(fun, y0, lower, upper, budget: int) -> tuple[str, int | None]:
+    """L-BFGS-B (``fun`` returns the value and gradient) from ``y0`` in the box
+    [``lower``, ``upper``], at most ``budget`` iterations and evaluations (scipy checks
+    ``maxfun`` only between iterations, so ``fun`` raises :class:`Stop` past it):
+    ``(message, iterations)``, or ``(why, None)`` where ``fun`` raised ``Stop(why)``.
+    Shared by ``search --refine`` and ``tune --refine``."""
+    try:
+        res = optimize.minimize(fun, y0, jac=True, method="L-BFGS-B",
+                                bounds=list(zip(lower, upper)),
+                                options={"maxfun": budget, "maxiter": budget})
+        return str(res.message), int(res.nit)
+    except Stop as stop:
+        return str(stop), None
 
 
 def check_arguments(study, column: str, budget) -> int:
@@ -126,12 +142,10 @@ def run_refine(out: Path, study, column: str, budget: int, seed: int,
                    desc=f"{study.study.name} refinement")
     frames: list[pd.DataFrame] = []
     t0 = time.perf_counter()
-    stop = {"why": None}
 
     def fun(y):
         if len(frames) >= budget:
-            stop["why"] = f"--refine-budget: {budget} flights used"
-            raise _Stop
+            raise Stop(f"--refine-budget: {budget} flights used")
         y = np.clip(np.asarray(y, float), lower, upper)[None]
         d = diff(space.from_search(y), space.search_derivative(y))
         if not frames:  # the start: refused if nothing moves the objective there
@@ -146,17 +160,11 @@ def run_refine(out: Path, study, column: str, budget: int, seed: int,
         if bar is not None:
             bar.update(1)
         if not (np.isfinite(d.g[0]) and np.all(np.isfinite(d.gradient[0]))):
-            stop["why"] = "a flight that is not ok (margin -inf): the worst point there is"
-            raise _Stop
+            raise Stop("a flight that is not ok (margin -inf): the worst point there is")
         return float(d.g[0]), d.gradient[0].copy()
 
     try:
-        res = optimize.minimize(fun, y0, jac=True, method="L-BFGS-B",
-                                bounds=list(zip(lower, upper)),
-                                options={"maxfun": budget, "maxiter": budget})
-        message, nit = str(res.message), int(res.nit)
-    except _Stop:
-        message, nit = stop["why"], None
+        message, nit = lbfgsb(fun, y0, lower, upper, budget)
     finally:
         if bar is not None:
             bar.close()
@@ -202,4 +210,5 @@ def _write(out, study, space, column, budget, best, y0, table, message, nit, t0)
     return Path(out)
 
 
-__all__ = ["DEFAULT_BUDGET", "REFINE_FILE", "REFINE_TABLE", "check_arguments", "run_refine"]
+__all__ = ["DEFAULT_BUDGET", "REFINE_FILE", "REFINE_TABLE", "Stop", "check_arguments", "lbfgsb",
+           "run_refine"]

@@ -52,7 +52,6 @@ import time
 
 import numpy as np
 import pandas as pd
-from scipy import optimize
 
 from ..campaign import draws as draws_mod
 from ..campaign import records
@@ -61,6 +60,7 @@ from ..errors import CampaignError
 from ..files import write_parquet
 from ..study.requirements import requirements
 from . import tunable
+from .refine import Stop, lbfgsb
 
 OK = records.ROW_STATUS.name(records.ROW_STATUS.OK)
 #: evaluations of N flights with derivatives, by default
@@ -69,10 +69,6 @@ DEFAULT_BUDGET = 8
 DEFAULT_RADIUS = 0.05
 METHOD = ("L-BFGS-B (scipy.optimize.minimize, jac=True, bounds = the unit box within "
           "--refine-radius of the start)")
-
-
-class _Stop(Exception):
-    """Ends the minimiser from inside its objective (budget spent, no gradient)."""
 
 
 def check_arguments(kind: str, refine: bool, budget, radius=None) -> tuple[int, float] | None:
@@ -193,40 +189,30 @@ def refine(fly, params, y0: np.ndarray, kind: str, q: float | None, budget: int,
     y0 = np.asarray(y0, float)
     lower, upper = np.maximum(y0 - radius, 0.0), np.minimum(y0 + radius, 1.0)
     ev = Refiner(fly, params, kind, q, progress)
-    ys, fs, stop = [], [], {"why": None}
+    ys, fs = [], []
     t0 = time.perf_counter()
 
     def fun(y):
         if len(ev.frames) >= budget:
-            stop["why"] = f"--refine-budget: {budget} evaluations used"
-            raise _Stop
+            raise Stop(f"--refine-budget: {budget} evaluations used")
         y = np.clip(np.asarray(y, float), lower, upper)
         f, g, rows = ev(y)
         ys.append(y.copy())
         fs.append(f)
         if "error" in rows and (rows["status"] == records.ERROR).all():
-            stop["why"] = ("the derivative program raised: "
-                           + str(rows["error"].iloc[0]).splitlines()[0][:300])
-            raise _Stop
+            raise Stop("the derivative program raised: "
+                       + str(rows["error"].iloc[0]).splitlines()[0][:300])
         if not (np.isfinite(f) and np.all(np.isfinite(g))):
-            stop["why"] = ("the objective's order statistic is a flight that is not ok "
-                           "(margin -inf): no gradient there")
-            raise _Stop
+            raise Stop("the objective's order statistic is a flight that is not ok "
+                       "(margin -inf): no gradient there")
         if len(ys) == 1 and not np.any(g):
             i = order_index(rows["margin"].to_numpy(float), kind, q)
-            stop["why"] = (f"at the start the objective is draw {int(rows['draw'].iloc[i])}'s "
-                           f"margin of {rows['margin_requirement'].iloc[i]}, which no tuned "
-                           "parameter moves (a zero gradient): nothing to refine")
-            raise _Stop
+            raise Stop(f"at the start the objective is draw {int(rows['draw'].iloc[i])}'s "
+                       f"margin of {rows['margin_requirement'].iloc[i]}, which no tuned "
+                       "parameter moves (a zero gradient): nothing to refine")
         return f, g
 
-    try:
-        res = optimize.minimize(fun, y0, jac=True, method="L-BFGS-B",
-                                bounds=list(zip(lower, upper)),
-                                options={"maxfun": budget, "maxiter": budget})
-        message, nit = str(res.message), int(res.nit)
-    except _Stop:
-        message, nit = stop["why"], None
+    message, nit = lbfgsb(fun, y0, lower, upper, budget)
     return {"frames": ev.frames, "objectives": fs, "y": ys, "message": message,
             "iterations": nit, "flown": ev.flown, "seconds": time.perf_counter() - t0,
             "bounds": [lower.tolist(), upper.tolist()]}
