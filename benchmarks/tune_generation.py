@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
+import sys
 import tomllib
 from pathlib import Path
 
@@ -29,6 +29,9 @@ from hmc_jax.campaign import draws as D  # noqa: E402
 from hmc_jax.loops import engine  # noqa: E402
 from hmc_jax.loops.settings import controls, engine_setup, lmi_kernel  # noqa: E402
 from hmc_jax.robust import tunable  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the benchmarks' helpers
+import _timing  # noqa: E402
 
 
 def main(argv=None):
@@ -60,18 +63,8 @@ def main(argv=None):
                          for c in cands], N)
     run = {"chunk": lambda: engine.run_jit(setup.config, setup.controls, batch),
            "generation": lambda: engine.run_jit(setup.config, per, batch)}
-    compile_s, times = {}, {k: [] for k in run}
-    for k, f in run.items():
-        t = time.perf_counter()
-        jax.block_until_ready(f())
-        compile_s[k] = time.perf_counter() - t
-    for _ in range(a.repeat):
-        for k, f in run.items():
-            t = time.perf_counter()
-            jax.block_until_ready(f())
-            times[k].append(time.perf_counter() - t)
+    compile_s, times = _timing.in_turn(run, a.repeat)
     med = {k: float(np.median(v)) for k, v in times.items()}
-    import sys
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import _machine
     res = {"study": a.study, "duration_s": a.duration, "steps": base.n_steps,

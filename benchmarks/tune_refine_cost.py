@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 import tomllib
 from pathlib import Path
 
@@ -32,6 +31,9 @@ from hmc_jax.campaign.gradients import controls_jacobian  # noqa: E402
 from hmc_jax.loops import engine  # noqa: E402
 from hmc_jax.loops.settings import lmi_kernel  # noqa: E402
 from hmc_jax.robust import tunable  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the benchmarks' helpers
+import _timing  # noqa: E402
 from hmc_jax.robust.tune import Flyer  # noqa: E402
 
 PARAMS = "mpc.r_weight=1:1000:log,model.beta.g=1e-4:1.5e-3:log,model.phi.g=1e-3:1e-2:log"
@@ -66,16 +68,7 @@ def main(argv=None):
     per = tunable.stack([fly.controls(own)] * K, N)
     run = {"generation": lambda: engine.run_jit(setup.config, per, big),
            "refine_evaluation": lambda: controls_jacobian(base, setup, batch, T)}
-    first, times = {}, {k: [] for k in run}
-    for k, f in run.items():
-        t = time.perf_counter()
-        jax.block_until_ready(f())
-        first[k] = time.perf_counter() - t
-    for _ in range(a.repeat):
-        for k, f in run.items():
-            t = time.perf_counter()
-            jax.block_until_ready(f())
-            times[k].append(time.perf_counter() - t)
+    first, times = _timing.in_turn(run, a.repeat)
     med = {k: float(np.median(v)) for k, v in times.items()}
     per_flight = {"primal": med["generation"] / (K * N), "derivative": med["refine_evaluation"] / N}
     sys.path.insert(0, str(Path(__file__).resolve().parent))
